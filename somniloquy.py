@@ -1,0 +1,812 @@
+"""Somniloquy in one file: a DreamerV3 world model that learns to say, in words, what its latent plans mean.
+
+Paper: "Translating Latent State World Model Representations into Natural Language" (Somniloquy).
+A transformer *translator* reads a sequence of RSSM latent states s_hat_{0:M} and writes the sentence a
+rule-based narrator would say about the true states behind them (Section 4, Algorithm 1). It is trained in
+the same update as the world model, and its loss may shape the latents (option (a), the default) or not
+(option (b), ``--detach-translator``).
+
+Run:
+    python somniloquy.py --env babyai            # 50K random steps -> world model + translator -> report
+
+Shape letters used in comments:
+    B batch of sequences    T time steps of a replayed chunk   S stochastic groups   K classes per group
+    D deter (size of h)     F feat = D + S*K                   E encoder embedding   A actions
+    W translation windows   M latent steps of a window         N tokens of a sentence   V vocabulary
+    d translator width
+
+Contents (top to bottom, leaves before what uses them):
+    1. Config (every field is a command-line flag; its help text is the field's comment)
+    2. Math helpers: symlog, two-hot, lambda-return, sinusoidal positions
+    3. Networks: MLP, grid encoder/decoder, LayerNorm GRU, RSSM, heads, translator (Section 4)
+    4. Replay buffer and translation windows (Algorithm 1, lines 7, 10, 14)
+    5. World-model + translator training (Algorithm 1, lines 9-20)
+    6. Evaluation of translations on held-out windows (posterior and imagined latents)
+    7. main(): exploration -> training -> checkpoint -> report
+"""
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+import envs
+import narrators
+from narrators import BOS, EOS, PAD
+
+logging.getLogger("sacrebleu").setLevel(logging.ERROR)  # it warns on every sentence-level score
+
+
+# =========================================================================================================
+# 1. Config
+# =========================================================================================================
+
+def flag(default, help_text, **kw):
+    return field(default=default, metadata={"help": help_text, **kw})
+
+
+@dataclass
+class Config:
+    env: str = flag("babyai", "environment", choices=["babyai"])
+    layout_seed: int = flag(100, "BabyAI layout seed (100 holds each of the paper's four goal objects once)")
+    seed: int = flag(0, "seed of the exploration policy, the replay sampling and the networks")
+    device: str = flag("cpu", "torch device, e.g. cpu or cuda")
+    run_dir: str = flag("", "where checkpoints and metrics go (default runs/<env>-layout<layout_seed>)")
+    retrain: bool = flag(False, "train a new world model even if the run directory holds one")
+    # data (Section 6.1.2: 50K steps of a uniform random policy, no reward, no termination)
+    explore_steps: int = flag(50_000, "environment steps of uniform-random exploration to train on")
+    eval_windows: int = flag(2000, "held-out windows the translation report is measured on")
+    # world model (DreamerV3)
+    deter: int = flag(256, "size of the deterministic state h")
+    stoch: int = flag(16, "number of categorical latent groups S in z")
+    classes: int = flag(16, "classes K per latent group")
+    hidden: int = flag(256, "width of the MLPs")
+    unimix: float = flag(0.01, "uniform mix into prior and posterior probabilities")
+    free_bits: float = flag(1.0, "KL free bits (nats, on the KL summed over groups)")
+    beta_pred: float = flag(1.0, "weight of the prediction (reconstruction) loss")
+    beta_dyn: float = flag(0.5, "weight of KL(sg(post) || prior)")
+    beta_rep: float = flag(0.1, "weight of KL(post || sg(prior))")
+    wm_lr: float = flag(3e-4, "world-model and translator learning rate (Adam)")
+    batch: int = flag(16, "replayed sequences per update")
+    seq_len: int = flag(64, "steps per replayed sequence")
+    updates: int = flag(3000, "world-model updates")
+    # translator (Section 4)
+    d_model: int = flag(128, "translator width d")
+    heads: int = flag(4, "attention heads")
+    enc_layers: int = flag(2, "transformer encoder layers")
+    dec_layers: int = flag(2, "transformer decoder layers")
+    ff: int = flag(256, "transformer feed-forward width")
+    dropout: float = flag(0.1, "transformer dropout")
+    window: int = flag(32, "longest latent window M the translator reads (>= plan horizon + 1)")
+    max_tokens: int = flag(96, "longest sentence N in tokens, BOS and EOS included")
+    beta_trans: float = flag(10.0, "weight of the translation loss in the world-model loss")
+    detach_translator: bool = flag(False, "option (b): stop translation gradients at the latents")
+    # logging
+    log_every: int = flag(50, "updates between metric lines")
+    compile: bool = flag(False, "torch.compile the world-model loss (pays off only on long runs)")
+
+
+# What a saved world model was trained with; a checkpoint that differs in any of these is not reused.
+WORLD_MODEL_KEYS = ("env", "layout_seed", "seed", "explore_steps", "deter", "stoch", "classes", "hidden",
+                    "unimix", "free_bits", "beta_pred", "beta_dyn", "beta_rep", "wm_lr", "batch", "seq_len",
+                    "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "dropout", "window",
+                    "max_tokens", "beta_trans", "detach_translator")
+
+
+def parse_config(argv=None) -> Config:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(Config):
+        name = "--" + f.name.replace("_", "-")
+        if f.type is bool or f.type == "bool":
+            parser.add_argument(name, action="store_true", help=f.metadata["help"])
+        else:
+            parser.add_argument(name, type=type(f.default), default=f.default, help=f.metadata["help"],
+                                choices=f.metadata.get("choices"))
+    args = parser.parse_args(argv)
+    cfg = Config(**vars(args))
+    positive = ("explore_steps", "eval_windows", "deter", "stoch", "classes", "hidden", "batch", "seq_len",
+                "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "window", "log_every")
+    for name in positive:
+        if getattr(cfg, name) <= 0:
+            parser.error(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+    if cfg.d_model % cfg.heads:
+        parser.error(f"--d-model ({cfg.d_model}) must be divisible by --heads ({cfg.heads})")
+    if cfg.max_tokens < 3:
+        parser.error("--max-tokens must be at least 3 (BOS, one word, EOS)")
+    if not 0 <= cfg.unimix < 1 or not 0 <= cfg.dropout < 1:
+        parser.error("--unimix and --dropout must lie in [0, 1)")
+    if cfg.explore_steps < cfg.seq_len:
+        parser.error(f"--explore-steps ({cfg.explore_steps}) must be at least --seq-len ({cfg.seq_len})")
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        parser.error("--device cuda asked for, but torch sees no CUDA device")
+    return cfg
+
+
+# =========================================================================================================
+# 2. Math helpers
+# =========================================================================================================
+
+def symlog(x):
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x):
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+TWO_HOT_BINS = torch.linspace(-20.0, 20.0, 255)  # in symlog space, DreamerV3's 255 bins
+
+
+def two_hot(x, bins=TWO_HOT_BINS):
+    """Scalars (...) -> (..., 255) weights on the two bins around symlog(x), which decode back to x."""
+    y = symlog(x).clamp(bins[0], bins[-1])
+    hi = torch.searchsorted(bins, y.contiguous(), right=True).clamp(1, len(bins) - 1)  # (...)
+    lo = hi - 1
+    w_hi = (y - bins[lo]) / (bins[hi] - bins[lo])  # (...)
+    return (F.one_hot(lo, len(bins)) * (1 - w_hi).unsqueeze(-1)
+            + F.one_hot(hi, len(bins)) * w_hi.unsqueeze(-1))  # (..., 255)
+
+
+def two_hot_decode(logits, bins=TWO_HOT_BINS):
+    return symexp((logits.softmax(-1) * bins.to(logits.device)).sum(-1))  # (...)
+
+
+def lambda_return(reward, cont, value, lam=0.95, gamma=0.997):
+    """TD(lambda) returns along an imagined trajectory, bootstrapped with the critic.
+
+    Timeline (index = state; the reward of a transition belongs to the state it leads to):
+        state      s_0   s_1   s_2  ...  s_H
+        reward           r_1   r_2  ...  r_H      r_t: received on arriving in s_t
+        cont       c_0   c_1   c_2  ...  c_H      c_t = 0: s_t is terminal
+        value      v_0   v_1   v_2  ...  v_H
+        R_t = r_{t+1} + gamma * c_{t+1} * ((1 - lam) * v_{t+1} + lam * R_{t+1}),   R_H = v_H
+    reward, cont, value: (..., H+1). Returns (..., H), the returns of s_0..s_{H-1}.
+    """
+    ret = value[..., -1]
+    out = []
+    for t in reversed(range(reward.shape[-1] - 1)):
+        ret = reward[..., t + 1] + gamma * cont[..., t + 1] * ((1 - lam) * value[..., t + 1] + lam * ret)
+        out.append(ret)
+    return torch.stack(out[::-1], -1)  # (..., H)
+
+
+def sinusoidal_positions(length, dim):
+    pos = torch.arange(length).unsqueeze(1)  # (L, 1)
+    freq = torch.exp(torch.arange(0, dim, 2) * (-math.log(10000.0) / dim))  # (dim/2,)
+    table = torch.zeros(length, dim)
+    table[:, 0::2], table[:, 1::2] = torch.sin(pos * freq), torch.cos(pos * freq)
+    return table  # (L, dim)
+
+
+# =========================================================================================================
+# 3. Networks
+# =========================================================================================================
+
+def mlp(inp, hidden, out, layers=1):
+    """DreamerV3 MLP: (Linear -> LayerNorm -> SiLU) x layers -> Linear."""
+    mods, d = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden, bias=False), nn.LayerNorm(hidden), nn.SiLU()]
+        d = hidden
+    return nn.Sequential(*mods, nn.Linear(d, out))
+
+
+# --- Observation encoder and decoder for a symbolic grid (MiniGrid's 7x7x3 egocentric view) -------------
+# Each cell holds (object, colour, state) indices; one-hot is the natural input and a per-cell categorical
+# the natural likelihood (no symlog needed on one-hot inputs). Pixel environments swap in a CNN pair with
+# the same two methods: encoder(obs) -> (B, T, E) and decoder.nll(feat, obs) -> (B, T).
+
+GRID_CHANNELS = (11, 6, 3)  # object, colour, state index ranges in MiniGrid
+N_DIRECTIONS = 4
+
+
+def grid_one_hot(obs):
+    image = obs["image"].long()  # (B, T, 7, 7, 3)
+    parts = [F.one_hot(image[..., c], n).flatten(-3) for c, n in enumerate(GRID_CHANNELS)]
+    parts.append(F.one_hot(obs["direction"].long(), N_DIRECTIONS))
+    return torch.cat(parts, -1).float()  # (B, T, 49*20 + 4)
+
+
+class GridEncoder(nn.Module):
+    def __init__(self, cells, hidden, embed):
+        super().__init__()
+        self.net = mlp(cells * sum(GRID_CHANNELS) + N_DIRECTIONS, hidden, embed, layers=2)
+
+    def forward(self, obs):
+        return self.net(grid_one_hot(obs))  # (B, T, E)
+
+
+class GridDecoder(nn.Module):
+    def __init__(self, feat, hidden, cells):
+        super().__init__()
+        self.cells = cells
+        self.net = mlp(feat, hidden, cells * sum(GRID_CHANNELS) + N_DIRECTIONS, layers=2)
+
+    def nll(self, feat, obs):
+        """Negative log-likelihood of the observation, summed over cells and channels: (B, T)."""
+        out = self.net(feat)  # (B, T, cells*20 + 4)
+        cell_logits, dir_logits = out[..., :-N_DIRECTIONS], out[..., -N_DIRECTIONS:]
+        cell_logits = cell_logits.unflatten(-1, (self.cells, sum(GRID_CHANNELS)))  # (B, T, 49, 20)
+        image = obs["image"].long().flatten(-3, -2)  # (B, T, 49, 3)
+        loss, start = 0.0, 0
+        for c, n in enumerate(GRID_CHANNELS):
+            logp = cell_logits[..., start:start + n].log_softmax(-1)  # (B, T, 49, n)
+            loss = loss - logp.gather(-1, image[..., c:c + 1]).squeeze(-1).sum(-1)  # (B, T)
+            start += n
+        loss = loss - dir_logits.log_softmax(-1).gather(-1, obs["direction"].long().unsqueeze(-1)).squeeze(-1)
+        return loss  # (B, T)
+
+
+# --- RSSM (DreamerV3): h_t = f(h_{t-1}, z_{t-1}, a_{t-1});  prior p(z_t | h_t);  posterior q(z_t | h_t, x_t)
+
+class LayerNormGRU(nn.Module):
+    """DreamerV3's GRU cell: one Linear over [x, h], LayerNorm, update gate biased towards keeping h."""
+
+    def __init__(self, inp, deter):
+        super().__init__()
+        self.linear = nn.Linear(inp + deter, 3 * deter, bias=False)
+        self.norm = nn.LayerNorm(3 * deter)
+
+    def forward(self, x, h):
+        reset, cand, update = self.norm(self.linear(torch.cat([x, h], -1))).chunk(3, -1)  # 3 x (B, D)
+        reset, update = torch.sigmoid(reset), torch.sigmoid(update - 1)
+        return update * torch.tanh(reset * cand) + (1 - update) * h  # (B, D)
+
+
+class RSSM(nn.Module):
+    def __init__(self, embed, actions, cfg: Config):
+        super().__init__()
+        self.S, self.K, self.D, self.A, self.unimix = cfg.stoch, cfg.classes, cfg.deter, actions, cfg.unimix
+        self.img_in = nn.Sequential(nn.Linear(self.S * self.K + actions, cfg.hidden, bias=False),
+                                    nn.LayerNorm(cfg.hidden), nn.SiLU())
+        self.gru = LayerNormGRU(cfg.hidden, self.D)
+        self.prior_net = mlp(self.D, cfg.hidden, self.S * self.K)
+        self.posterior_net = mlp(self.D + embed, cfg.hidden, self.S * self.K)
+
+    def logits(self, raw):
+        """1% uniform mix into the probabilities, before sampling and before the KL (DreamerV3)."""
+        probs = raw.unflatten(-1, (self.S, self.K)).softmax(-1)  # (..., S, K)
+        return torch.log((1 - self.unimix) * probs + self.unimix / self.K)  # (..., S, K)
+
+    @staticmethod
+    def sample(logits):
+        """Straight-through one-hot sample (Gumbel-max), flattened: (..., S, K) -> (..., S*K)."""
+        probs = logits.softmax(-1)
+        gumbel = -torch.log(-torch.log(torch.rand_like(probs).clamp(1e-20, 1.0)))
+        onehot = F.one_hot((logits + gumbel).argmax(-1), logits.shape[-1]).to(probs.dtype)
+        return (onehot + probs - probs.detach()).flatten(-2)
+
+    def step(self, h, z, action):
+        """One recurrent step: (B, D), (B, S*K), (B, A) one-hot -> h' (B, D)."""
+        return self.gru(self.img_in(torch.cat([z, action], -1)), h)
+
+    def prior(self, h):
+        return self.logits(self.prior_net(h))  # (..., S, K)
+
+    def observe(self, embed, action, is_first):
+        """Posterior pass over a replayed chunk.
+
+        embed (B, T, E), action (B, T, A) one-hot of a_{t-1} (the action that led to x_t), is_first (B, T).
+        Where is_first, h, z *and the previous action* are reset to zero, so no information leaks across an
+        episode start (forgetting the action is a classic port bug).
+        Returns h (B, T, D), z (B, T, S*K), posterior logits (B, T, S, K).
+        """
+        B, T, _ = embed.shape
+        h = embed.new_zeros(B, self.D)
+        z = embed.new_zeros(B, self.S * self.K)
+        hs, zs, logits = [], [], []
+        for t in range(T):
+            keep = (1.0 - is_first[:, t].float()).unsqueeze(-1)  # (B, 1)
+            h = self.step(h * keep, z * keep, action[:, t] * keep)  # (B, D)
+            post = self.logits(self.posterior_net(torch.cat([h, embed[:, t]], -1)))  # (B, S, K)
+            z = self.sample(post)  # (B, S*K)
+            hs.append(h), zs.append(z), logits.append(post)
+        return torch.stack(hs, 1), torch.stack(zs, 1), torch.stack(logits, 1)
+
+    def imagine(self, h, z, actions):
+        """Open-loop prior rollout: start (W, D), (W, S*K); actions (W, L, A) one-hot -> h, z (W, L, ...)."""
+        hs, zs = [], []
+        for t in range(actions.shape[1]):
+            h = self.step(h, z, actions[:, t])  # (W, D)
+            z = self.sample(self.prior(h))  # (W, S*K)
+            hs.append(h), zs.append(z)
+        return torch.stack(hs, 1), torch.stack(zs, 1)
+
+
+def kl_categorical(p_logits, q_logits):
+    """KL(p || q) of S independent categoricals, summed over groups: (..., S, K) -> (...)."""
+    return (p_logits.softmax(-1) * (p_logits - q_logits)).sum((-2, -1))
+
+
+class TwoHotHead(nn.Module):
+    """Reward or critic head: 255-bin two-hot in symlog space, output zero-initialised (predicts 0 at first)."""
+
+    def __init__(self, feat, hidden):
+        super().__init__()
+        self.net = mlp(feat, hidden, len(TWO_HOT_BINS), layers=2)
+        nn.init.zeros_(self.net[-1].weight), nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, feat):
+        return self.net(feat)  # (..., 255) logits
+
+    def loss(self, feat, target):
+        return -(two_hot(target, TWO_HOT_BINS.to(feat.device)) * self(feat).log_softmax(-1)).sum(-1)  # (...)
+
+    def predict(self, feat):
+        return two_hot_decode(self(feat))  # (...)
+
+
+# --- Translator (Section 4): linear latent embedding f_phi, transformer encoder T_enc, decoder T_dec -----
+# Written out instead of nn.Transformer so that decoding can keep a key/value cache: greedy decoding then
+# costs one token's compute per step instead of recomputing the whole prefix.
+
+class Attention(nn.Module):
+    def __init__(self, d, heads, dropout):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.q, self.kv, self.out = nn.Linear(d, d), nn.Linear(d, 2 * d), nn.Linear(d, d)
+
+    def keys_values(self, context):
+        k, v = self.kv(context).unflatten(-1, (2, self.heads, -1)).unbind(-3)  # 2 x (W, L, H, d/H)
+        return k.transpose(1, 2), v.transpose(1, 2)  # (W, H, L, d/H)
+
+    def forward(self, x, k, v, mask=None, causal=False):
+        q = self.q(x).unflatten(-1, (self.heads, -1)).transpose(1, 2)  # (W, H, Lq, d/H)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal,
+                                           dropout_p=self.dropout if self.training else 0.0)
+        return self.out(y.transpose(1, 2).flatten(-2))  # (W, Lq, d)
+
+
+class TransformerLayer(nn.Module):
+    """Pre-norm transformer layer: self-attention, optional cross-attention, feed-forward."""
+
+    def __init__(self, d, heads, ff, dropout, cross):
+        super().__init__()
+        self.self_attn, self.norm1 = Attention(d, heads, dropout), nn.LayerNorm(d)
+        self.cross_attn = Attention(d, heads, dropout) if cross else None
+        self.norm2 = nn.LayerNorm(d) if cross else None
+        self.ff = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, ff), nn.GELU(), nn.Linear(ff, d))
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x, mask=None, causal=False, memory_kv=None, memory_mask=None, cache=None):
+        """x (W, L, d). With ``cache`` (a dict), x is only the newest position(s) and keys/values of earlier
+        positions are read from, and appended to, the cache."""
+        y = self.norm1(x)
+        k, v = self.self_attn.keys_values(y)  # (W, H, L, d/H)
+        if cache is not None:
+            if "k" in cache:
+                k, v = torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 2)
+            cache["k"], cache["v"] = k, v
+            causal = False  # the newest token may look at everything before it
+        x = x + self.drop(self.self_attn(y, k, v, mask=mask, causal=causal))
+        if self.cross_attn is not None:
+            x = x + self.drop(self.cross_attn(self.norm2(x), *memory_kv, mask=memory_mask))
+        return x + self.drop(self.ff(x))
+
+
+class Translator(nn.Module):
+    """f_trans: latent states s_hat_{0:M} (W, M, F) -> word tokens l_{0:N}."""
+
+    def __init__(self, feat, vocab, cfg: Config):
+        super().__init__()
+        d = cfg.d_model
+        self.embed_latent = nn.Linear(feat, d)  # f_phi of Algorithm 1 line 16
+        self.embed_token = nn.Embedding(vocab, d)
+        self.register_buffer("latent_pos", sinusoidal_positions(cfg.window, d), persistent=False)
+        self.register_buffer("token_pos", sinusoidal_positions(cfg.max_tokens, d), persistent=False)
+        self.encoder = nn.ModuleList([TransformerLayer(d, cfg.heads, cfg.ff, cfg.dropout, False)
+                                      for _ in range(cfg.enc_layers)])
+        self.decoder = nn.ModuleList([TransformerLayer(d, cfg.heads, cfg.ff, cfg.dropout, True)
+                                      for _ in range(cfg.dec_layers)])
+        self.enc_norm, self.dec_norm = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.head = nn.Linear(d, vocab)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def encode(self, feats, lengths):
+        """T_enc (line 17). feats (W, M, F), lengths (W,) -> memory (W, M, d) and its key mask (W, 1, 1, M)."""
+        M = feats.shape[1]
+        mask = (torch.arange(M, device=feats.device) < lengths.unsqueeze(1))[:, None, None, :]  # (W,1,1,M)
+        x = self.drop(self.embed_latent(feats) + self.latent_pos[:M])  # (W, M, d)
+        for layer in self.encoder:
+            x = layer(x, mask=mask)
+        return self.enc_norm(x), mask
+
+    def memory_kv(self, memory):
+        return [layer.cross_attn.keys_values(memory) for layer in self.decoder]
+
+    def forward(self, feats, lengths, tokens_in):
+        """Teacher forcing (line 18): logits (W, N, V) of the next token given the true tokens before it."""
+        memory, mask = self.encode(feats, lengths)
+        x = self.drop(self.embed_token(tokens_in) + self.token_pos[:tokens_in.shape[1]])  # (W, N, d)
+        for layer, kv in zip(self.decoder, self.memory_kv(memory)):
+            x = layer(x, causal=True, memory_kv=kv, memory_mask=mask)
+        return self.head(self.dec_norm(x))  # (W, N, V)
+
+    def loss(self, feats, lengths, tokens):
+        """Cross-entropy summed over the tokens of a sentence, averaged over sentences (line 19)."""
+        logits = self(feats, lengths, tokens[:, :-1])  # (W, N-1, V)
+        ce = F.cross_entropy(logits.transpose(1, 2), tokens[:, 1:], ignore_index=PAD, reduction="none")
+        return ce.sum(1).mean()
+
+    @torch.no_grad()
+    def greedy(self, feats, lengths, max_tokens):
+        """Batched greedy decoding with a key/value cache; stops as soon as every sentence has ended.
+
+        Returns (W, n) word ids after BOS, n <= max_tokens - 1, PAD after each sentence's EOS.
+        """
+        memory, mask = self.encode(feats, lengths)
+        memory_kv = self.memory_kv(memory)
+        W = feats.shape[0]
+        tokens = torch.full((W, 1), BOS, dtype=torch.long, device=feats.device)
+        done = torch.zeros(W, dtype=torch.bool, device=feats.device)
+        caches = [{} for _ in self.decoder]
+        out = []
+        for n in range(max_tokens - 1):
+            x = self.embed_token(tokens) + self.token_pos[n]  # (W, 1, d): only the newest token
+            for layer, kv, cache in zip(self.decoder, memory_kv, caches):
+                x = layer(x, memory_kv=kv, memory_mask=mask, cache=cache)
+            tokens = self.head(self.dec_norm(x[:, -1])).argmax(-1, keepdim=True)  # (W, 1)
+            tokens = tokens.masked_fill(done.unsqueeze(1), PAD)
+            out.append(tokens)
+            done = done | (tokens.squeeze(1) == EOS)
+            if bool(done.all()):
+                break
+        return torch.cat(out, 1)  # (W, n)
+
+
+# --- The world model: encoder, RSSM, decoder, reward and continue heads, translator ----------------------
+
+class WorldModel(nn.Module):
+    def __init__(self, obs_space, actions, vocab, cfg: Config):
+        super().__init__()
+        self.cfg, self.actions, self.vocab = cfg, actions, vocab
+        cells = obs_space["image"].shape[0] * obs_space["image"].shape[1]
+        feat = cfg.deter + cfg.stoch * cfg.classes
+        self.encoder = GridEncoder(cells, cfg.hidden, cfg.hidden)
+        self.rssm = RSSM(cfg.hidden, actions, cfg)
+        self.decoder = GridDecoder(feat, cfg.hidden, cells)
+        self.reward = TwoHotHead(feat, cfg.hidden)  # exists, but the reward-free BabyAI run never trains it
+        self.cont = mlp(feat, cfg.hidden, 1, layers=2)  # logit of "not terminal", likewise unused here
+        self.translator = Translator(feat, len(vocab), cfg)
+
+    def observe(self, batch):
+        """Posterior features of a replayed chunk: feat (B, T, F) and posterior logits (B, T, S, K)."""
+        embed = self.encoder(batch["obs"])  # (B, T, E)
+        action = F.one_hot(batch["action"], self.actions).float()  # (B, T, A)
+        h, z, post = self.rssm.observe(embed, action, batch["is_first"])
+        return torch.cat([h, z], -1), h, post  # feat = concat(h, flatten(z))
+
+
+# =========================================================================================================
+# 4. Replay buffer and translation windows (Algorithm 1, lines 7, 10 and 14)
+# =========================================================================================================
+
+class Replay:
+    """Flat arrays of steps in arrival order. Step t stores x_t, a_{t-1} (the action that led to x_t, 0 at an
+    episode start), r_t, is_first_t, is_terminal_t and the narrator state s_t."""
+
+    def __init__(self):
+        self.steps = {}
+
+    def add_episode(self, episode: dict):
+        for key, value in episode.items():
+            self.steps.setdefault(key, []).append(value)
+        self._flat = None
+
+    @property
+    def flat(self):
+        if self._flat is None:
+            self._flat = {k: np.concatenate(v) for k, v in self.steps.items()}
+        return self._flat
+
+    def __len__(self):
+        return len(self.flat["is_first"]) if self.steps else 0
+
+    def sample(self, batch, length, rng):
+        """Uniform chunks (B, T); the first step of every chunk is marked is_first (DreamerV3)."""
+        starts = rng.integers(0, len(self) - length + 1, size=batch)  # (B,)
+        idx = starts[:, None] + np.arange(length)  # (B, T)
+        out = {k: v[idx] for k, v in self.flat.items()}
+        out["is_first"] = out["is_first"].copy()
+        out["is_first"][:, 0] = True
+        return out
+
+
+def cut_windows(is_first, max_len, rng):
+    """Cut each row of a chunk into consecutive windows of random length 1..max_len that never cross an
+    episode start. is_first (B, T) bool -> int array (W, 3) of (row, start, length)."""
+    B, T = is_first.shape
+    windows = []
+    for b in range(B):
+        bounds = list(np.flatnonzero(is_first[b])) + [T]  # segment starts; row 0 is always a start
+        if bounds[0] != 0:
+            bounds.insert(0, 0)
+        for seg_start, seg_end in zip(bounds[:-1], bounds[1:]):
+            t = seg_start
+            while t < seg_end:
+                length = min(int(rng.integers(1, max_len + 1)), seg_end - t)
+                windows.append((b, t, length))
+                t += length
+    return np.array(windows, dtype=np.int64).reshape(-1, 3)
+
+
+def gather_windows(feat, windows, max_len):
+    """feat (B, T, F), windows (W, 3) -> padded window features (W, M, F) and lengths (W,)."""
+    B, T, _ = feat.shape
+    rows, starts, lengths = (torch.as_tensor(windows[:, i], device=feat.device) for i in range(3))
+    offsets = torch.arange(max_len, device=feat.device)  # (M,)
+    pos = (starts.unsqueeze(1) + offsets).clamp(max=T - 1)  # (W, M); padding repeats the last step
+    return feat[rows.unsqueeze(1), pos], lengths  # (W, M, F), (W,)
+
+
+def narrate_windows(narrate, vocab, states, windows, max_tokens):
+    """True states of each window -> padded token ids (W, N). Sentences longer than N are cut."""
+    ids = [vocab.encode(narrate(states[b, s:s + n]))[:max_tokens] for b, s, n in windows]
+    out = np.full((len(ids), max(map(len, ids))), PAD, dtype=np.int64)
+    for i, seq in enumerate(ids):
+        out[i, :len(seq)] = seq
+    return out  # (W, N)
+
+
+# =========================================================================================================
+# 5. World-model + translator training (Algorithm 1, lines 9-20)
+# =========================================================================================================
+
+def to_torch(batch, device):
+    return {"obs": {k: torch.as_tensor(batch[k], device=device) for k in ("image", "direction")},
+            "action": torch.as_tensor(batch["action"], device=device),
+            "is_first": torch.as_tensor(batch["is_first"], device=device)}
+
+
+def world_model_loss(wm: WorldModel, batch, windows, tokens):
+    """L_model = beta_pred L_pred + beta_dyn L_dyn + beta_rep L_rep + beta_trans L_trans (line 20).
+
+    batch: a replayed chunk as tensors; windows (W, 3) cut from it; tokens (W, N) the narrations.
+    """
+    cfg = wm.cfg
+    feat, h, post = wm.observe(batch)  # (B, T, F), (B, T, D), (B, T, S, K)        lines 11, 13
+    prior = wm.rssm.prior(h)  # (B, T, S, K)
+    # KL balancing with free bits, on the KL summed over the S groups of each step (line 12)
+    dyn = kl_categorical(post.detach(), prior).clamp(min=cfg.free_bits).mean()
+    rep = kl_categorical(post, prior.detach()).clamp(min=cfg.free_bits).mean()
+    pred = wm.decoder.nll(feat, batch["obs"]).mean()
+    # Translation (lines 14-19): option (a) lets the loss shape the latents, option (b) detaches them
+    src = feat.detach() if cfg.detach_translator else feat
+    window_feats, lengths = gather_windows(src, windows, cfg.window)  # (W, M, F), (W,)
+    trans = wm.translator.loss(window_feats, lengths, tokens)
+    loss = cfg.beta_pred * pred + cfg.beta_dyn * dyn + cfg.beta_rep * rep + cfg.beta_trans * trans
+    return loss, {"loss/pred": pred, "loss/dyn": dyn, "loss/rep": rep, "loss/trans": trans}
+
+
+def train_world_model(wm, replay, narrate, cfg: Config, rng, log_path=None):
+    """Algorithm 1, lines 9-21, on a fixed replay (the reward-free exploration phase of Section 6.1.2)."""
+    opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
+    loss_fn = torch.compile(world_model_loss) if cfg.compile else world_model_loss
+    history, log = [], open(log_path, "w") if log_path else None
+    start = time.time()
+    bar = tqdm(range(1, cfg.updates + 1), desc="world model", unit="upd", dynamic_ncols=True)
+    for update in bar:
+        chunk = replay.sample(cfg.batch, cfg.seq_len, rng)  # line 10
+        windows = cut_windows(chunk["is_first"], cfg.window, rng)  # line 14
+        tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
+                                                 cfg.max_tokens), device=cfg.device)  # line 15
+        loss, metrics = loss_fn(wm, to_torch(chunk, cfg.device), windows, tokens)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
+        opt.step()
+        if update % cfg.log_every == 0 or update == cfg.updates:
+            row = {"update": update, **{k: round(float(v.detach()), 4) for k, v in metrics.items()},
+                   "grad_norm": round(float(grad_norm), 2), "time_s": round(time.time() - start, 1)}
+            history.append(row)
+            bar.set_postfix(pred=row["loss/pred"], trans=row["loss/trans"], dyn=row["loss/dyn"])
+            if log:
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+    if log:
+        log.close()
+    return history
+
+
+def plot_losses(history, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    keys = [k for k in history[0] if k.startswith("loss/")]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3))
+    x = [row["update"] for row in history]
+    for ax, key in zip(axes, keys):
+        ax.plot(x, [row[key] for row in history])
+        ax.set_title(key), ax.set_xlabel("world-model update")
+        if key == "loss/trans":
+            ax.set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# =========================================================================================================
+# 6. Evaluation: translations of held-out windows vs the narration of what truly happened
+# =========================================================================================================
+
+def sentence_bleu4(hypothesis, reference):
+    """Sentence BLEU-4 as the paper scores it: uniform weights, no smoothing, brevity penalty (sacrebleu)."""
+    from sacrebleu.metrics import BLEU
+    bleu = BLEU(smooth_method="none", effective_order=False)
+    return bleu.sentence_score(hypothesis, [reference]).score / 100.0
+
+
+def sample_windows(episode_lengths, count, max_len, rng):
+    """Random (episode, start, length) windows, lengths 1..max_len, each inside one episode."""
+    ep = rng.integers(0, len(episode_lengths), size=count)
+    lengths = np.minimum(rng.integers(1, max_len + 1, size=count), episode_lengths[ep])
+    starts = (rng.random(count) * (episode_lengths[ep] - lengths + 1)).astype(np.int64)
+    return np.stack([ep, starts, lengths], 1)  # (W, 3)
+
+
+@torch.no_grad()
+def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
+    """Translate held-out windows from posterior latents and from prior latents imagined open-loop from the
+    window's first posterior state with the window's real actions; compare with the narration.
+
+    episodes: a dict of arrays (E, L, ...) of whole episodes from reset. Returns a report dict.
+    """
+    wm.eval()
+    batch = to_torch(episodes, cfg.device)
+    feat, h, _ = wm.observe(batch)  # (E, L, F)
+    lengths_per_ep = np.full(len(episodes["is_first"]), episodes["is_first"].shape[1])
+    windows = sample_windows(lengths_per_ep, cfg.eval_windows, cfg.window, rng)  # (W, 3)
+    post_feats, lengths = gather_windows(feat, windows, cfg.window)  # (W, M, F)
+    # Imagination: s_hat_0 is the posterior at the window start; a_{start+k} leads to step start+k
+    D = cfg.deter
+    start_feat = post_feats[:, 0]  # (W, F)
+    pos = torch.as_tensor(windows[:, 1:2] + np.arange(1, cfg.window), device=cfg.device)  # (W, M-1)
+    pos = pos.clamp(max=feat.shape[1] - 1)
+    rows = torch.as_tensor(windows[:, :1], device=cfg.device)
+    actions = F.one_hot(batch["action"][rows, pos], wm.actions).float()  # (W, M-1, A)
+    hs, zs = wm.rssm.imagine(start_feat[:, :D], start_feat[:, D:], actions)  # (W, M-1, D), (W, M-1, S*K)
+    prior_feats = torch.cat([start_feat.unsqueeze(1), torch.cat([hs, zs], -1)], 1)  # (W, M, F)
+    references = [narrate(episodes["narrator_state"][e, s:s + n]) for e, s, n in windows]
+    report = {"windows": len(windows)}
+    for name, feats in (("posterior", post_feats), ("prior", prior_feats)):
+        ids = torch.cat([wm.translator.greedy(feats[i:i + chunk], lengths[i:i + chunk], cfg.max_tokens).cpu()
+                         for i in range(0, len(windows), chunk)]) if len(windows) else []
+        hyps = [wm.vocab.decode(row) for row in ids]
+        exact = np.mean([hy == re for hy, re in zip(hyps, references)])
+        bleu = np.mean([sentence_bleu4(hy, re) for hy, re in zip(hyps, references)])
+        report[name] = {"exact_match": float(exact), "bleu4": float(bleu),
+                        "examples": [{"narration": re, "translation": hy}
+                                     for hy, re in list(zip(hyps, references))[:5]]}
+    wm.train()
+    return report
+
+
+# =========================================================================================================
+# 7. Exploration, checkpoints, main()
+# =========================================================================================================
+
+def explore(env, steps, rng, desc="explore"):
+    """Uniform-random exploration in whole episodes (the env truncates them), as a list of episode dicts."""
+    episodes, total = [], 0
+    with tqdm(total=steps, desc=desc, unit="step", dynamic_ncols=True) as bar:
+        while total < steps:
+            obs, info = env.reset()
+            ep = {"image": [obs["image"]], "direction": [obs["direction"]], "action": [0], "is_first": [True],
+                  "narrator_state": [info["narrator_state"]]}
+            done = False
+            while not done and total < steps:
+                action = int(rng.integers(env.action_space.n))
+                obs, _, terminated, truncated, info = env.step(action)
+                for key, value in (("image", obs["image"]), ("direction", obs["direction"]),
+                                   ("action", action), ("is_first", False),
+                                   ("narrator_state", info["narrator_state"])):
+                    ep[key].append(value)
+                done, total = terminated or truncated, total + 1
+                bar.update(1)
+            episodes.append({k: np.asarray(v) for k, v in ep.items()})
+    return episodes
+
+
+def stack_episodes(episodes):
+    """Equal-length episodes -> dict of arrays (E, L, ...)."""
+    return {k: np.stack([ep[k] for ep in episodes]) for k in episodes[0]}
+
+
+def world_model_settings(cfg: Config) -> dict:
+    return {k: getattr(cfg, k) for k in WORLD_MODEL_KEYS}
+
+
+def load_world_model(path, cfg: Config, env):
+    """Load a saved world model, refusing one trained with other settings."""
+    ckpt = torch.load(path, map_location=cfg.device, weights_only=False)
+    saved = ckpt.get("settings", {})
+    wanted = world_model_settings(cfg)
+    diff = [f"--{k.replace('_', '-')} {saved.get(k)!r} (asked {v!r})" for k, v in wanted.items()
+            if saved.get(k) != v]
+    if diff:
+        raise CheckpointMismatch(f"{path} was trained with other settings: " + ", ".join(diff)
+                                 + ". Pass --retrain to replace it or --run-dir to keep both.")
+    wm = make_world_model(env, cfg)
+    wm.load_state_dict(ckpt["state_dict"])
+    return wm, ckpt
+
+
+class CheckpointMismatch(Exception):
+    pass
+
+
+def make_world_model(env, cfg: Config):
+    return WorldModel(env.observation_space, env.action_space.n, narrators.BABYAI_VOCAB, cfg).to(cfg.device)
+
+
+def save_atomic(obj, path):
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def main(argv=None):
+    cfg = parse_config(argv)
+    run_dir = cfg.run_dir or os.path.join("runs", f"{cfg.env}-layout{cfg.layout_seed}")
+    ckpt_path = os.path.join(run_dir, "world_model.pt")
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    env = envs.make_env(cfg.env, cfg.layout_seed)
+    narrate = narrators.narrate_babyai
+
+    if os.path.exists(ckpt_path) and not cfg.retrain:
+        try:
+            wm, ckpt = load_world_model(ckpt_path, cfg, env)
+        except CheckpointMismatch as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"reusing the world model in {ckpt_path} (pass --retrain to train a new one)")
+        report = ckpt["report"]
+    else:
+        os.makedirs(run_dir, exist_ok=True)
+        t0 = time.time()
+        replay = Replay()
+        for ep in explore(env, cfg.explore_steps, rng):
+            replay.add_episode(ep)
+        explore_s = time.time() - t0
+        wm = make_world_model(env, cfg)
+        t1 = time.time()
+        history = train_world_model(wm, replay, narrate, cfg, rng, os.path.join(run_dir, "wm_metrics.jsonl"))
+        train_s = time.time() - t1
+        plot_losses(history, os.path.join(run_dir, "wm_losses.png"))
+        heldout_rng = np.random.default_rng(cfg.seed + 10_000)  # other actions than the training data
+        heldout = stack_episodes([ep for ep in explore(env, 64 * 64, heldout_rng, desc="held-out")
+                                  if len(ep["is_first"]) == env.max_steps + 1])
+        report = evaluate_translation(wm, heldout, narrate, cfg, heldout_rng)
+        report.update(explore_s=round(explore_s, 1), train_s=round(train_s, 1),
+                      updates_per_s=round(cfg.updates / train_s, 2))
+        save_atomic({"settings": world_model_settings(cfg), "state_dict": wm.state_dict(),
+                     "vocab": wm.vocab.words, "report": report}, ckpt_path)
+        with open(os.path.join(run_dir, "wm_report.json"), "w") as f:
+            json.dump(report, f, indent=2)
+        print(f"saved {ckpt_path}; exploration {explore_s:.0f} s, training {train_s:.0f} s")
+
+    for name in ("posterior", "prior"):
+        for ex in report[name]["examples"][:2]:
+            print(f"  [{name}] narration:   {ex['narration']}\n  [{name}] translation: {ex['translation']}")
+    for name, what in (("posterior", "posterior latents"), ("prior", "imagined latents (open loop)")):
+        r = report[name]
+        print(f"translation exact match {100 * r['exact_match']:.1f}%, BLEU-4 {r['bleu4']:.2f} "
+              f"on {report['windows']} held-out windows, {what}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
