@@ -58,14 +58,13 @@ def narrate_babyai(states: np.ndarray) -> str:
         sentence = "i will turn in place"
     else:
         sentence = "i will stay still"
-    visits, previous = [], None
-    for row in states:  # an object is "gone to" each time the agent starts facing it
+    visits = []
+    for row in states:  # an object is "gone to" when the agent faces it, and again only after another one
         current = front_object(row)
-        if current is not None and current != previous:
-            visits.append(f"go to the {current[0]} {current[1]}")
-        previous = current
+        if current is not None and (not visits or visits[-1] != current):
+            visits.append(current)
     if visits:
-        sentence += " and " + " then ".join(visits)
+        sentence += " and " + " then ".join(f"go to the {color} {obj_type}" for color, obj_type in visits)
     return sentence
 
 

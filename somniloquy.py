@@ -330,6 +330,15 @@ def kl_categorical(p_logits, q_logits):
     return (p_logits.softmax(-1) * (p_logits - q_logits)).sum((-2, -1))
 
 
+def kl_losses(post, prior, free_bits):
+    """DreamerV3's KL balancing: L_dyn trains the prior towards the posterior, L_rep the posterior towards
+    the prior; each is clipped below at ``free_bits`` nats per step, so a KL already that small gives no
+    gradient. post, prior (B, T, S, K) -> two scalars."""
+    dyn = kl_categorical(post.detach(), prior).clamp(min=free_bits).mean()
+    rep = kl_categorical(post, prior.detach()).clamp(min=free_bits).mean()
+    return dyn, rep
+
+
 class TwoHotHead(nn.Module):
     """Reward or critic head: 255-bin two-hot in symlog space, output zero-initialised (predicts 0 at first)."""
 
@@ -434,11 +443,20 @@ class Translator(nn.Module):
             x = layer(x, causal=True, memory_kv=kv, memory_mask=mask)
         return self.head(self.dec_norm(x))  # (W, N, V)
 
-    def loss(self, feats, lengths, tokens):
-        """Cross-entropy summed over the tokens of a sentence, averaged over sentences (line 19)."""
-        logits = self(feats, lengths, tokens[:, :-1])  # (W, N-1, V)
-        ce = F.cross_entropy(logits.transpose(1, 2), tokens[:, 1:], ignore_index=PAD, reduction="none")
-        return ce.sum(1).mean()
+    def loss(self, feats, lengths, tokens, buckets=4):
+        """Cross-entropy summed over the tokens of a sentence, averaged over sentences (line 19).
+
+        Windows are sorted by sentence length and run in a few buckets, each padded only to its own longest
+        sentence and window: the same loss as one padded batch, at a fraction of the compute.
+        """
+        n_tokens = (tokens != PAD).sum(1)  # (W,)
+        total = 0.0
+        for idx in torch.argsort(n_tokens).tensor_split(min(buckets, len(tokens))):
+            N, M = int(n_tokens[idx].max()), int(lengths[idx].max())
+            logits = self(feats[idx, :M], lengths[idx], tokens[idx, :N - 1])  # (w, N-1, V)
+            total = total + F.cross_entropy(logits.transpose(1, 2), tokens[idx, 1:N], ignore_index=PAD,
+                                            reduction="sum")
+        return total / len(tokens)
 
     @torch.no_grad()
     def greedy(self, feats, lengths, max_tokens):
@@ -578,9 +596,7 @@ def world_model_loss(wm: WorldModel, batch, windows, tokens):
     cfg = wm.cfg
     feat, h, post = wm.observe(batch)  # (B, T, F), (B, T, D), (B, T, S, K)        lines 11, 13
     prior = wm.rssm.prior(h)  # (B, T, S, K)
-    # KL balancing with free bits, on the KL summed over the S groups of each step (line 12)
-    dyn = kl_categorical(post.detach(), prior).clamp(min=cfg.free_bits).mean()
-    rep = kl_categorical(post, prior.detach()).clamp(min=cfg.free_bits).mean()
+    dyn, rep = kl_losses(post, prior, cfg.free_bits)  # line 12
     pred = wm.decoder.nll(feat, batch["obs"]).mean()
     # Translation (lines 14-19): option (a) lets the loss shape the latents, option (b) detaches them
     src = feat.detach() if cfg.detach_translator else feat

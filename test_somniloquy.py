@@ -1,0 +1,290 @@
+"""Tests of what DreamerV3 / Somniloquy ports get wrong, and a smoke test of the command line.
+
+Run: python -m pytest -q
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import envs
+import narrators
+import somniloquy as S
+from narrators import BABYAI_VOCAB, BOS, EOS, PAD, narrate_babyai
+
+TINY = ["--explore-steps", "400", "--updates", "4", "--log-every", "2", "--eval-windows", "16",
+        "--deter", "32", "--stoch", "4", "--classes", "4", "--hidden", "32", "--d-model", "32",
+        "--heads", "2", "--enc-layers", "1", "--dec-layers", "1", "--ff", "32", "--batch", "4",
+        "--seq-len", "16"]
+
+
+def tiny_config(*extra):
+    return S.parse_config(TINY + list(extra))
+
+
+# --- math ------------------------------------------------------------------------------------------------
+
+def test_symlog_two_hot_round_trip():
+    x = torch.tensor([-1234.5, -3.0, -0.2, 0.0, 0.7, 5.0, 99.0, 1e5])
+    assert torch.allclose(S.symexp(S.symlog(x)), x, rtol=1e-5)
+    weights = S.two_hot(x)  # (8, 255)
+    assert torch.allclose(weights.sum(-1), torch.ones(8))
+    assert ((weights > 0).sum(-1) <= 2).all()
+    # decoding the two-hot weights as if they were probabilities gives x back
+    assert torch.allclose(S.two_hot_decode(torch.log(weights + 1e-30)), x, rtol=1e-4, atol=1e-4)
+
+
+def test_reward_head_starts_at_zero():
+    head = S.TwoHotHead(8, 16)
+    assert torch.allclose(head.predict(torch.randn(5, 8)), torch.zeros(5), atol=1e-6)
+
+
+def test_lambda_return_by_hand():
+    lam, gamma = 0.5, 0.9
+    reward = torch.tensor([0.0, 1.0, 2.0])  # r_1 = 1 arrives in s_1, r_2 = 2 in s_2
+    cont = torch.tensor([1.0, 1.0, 0.0])  # s_2 is terminal
+    value = torch.tensor([10.0, 20.0, 30.0])
+    R1 = 2.0 + gamma * 0.0 * ((1 - lam) * 30.0 + lam * 30.0)  # = 2
+    R0 = 1.0 + gamma * 1.0 * ((1 - lam) * 20.0 + lam * R1)  # = 1 + 0.9 * (10 + 1) = 10.9
+    out = S.lambda_return(reward, cont, value, lam=lam, gamma=gamma)
+    assert torch.allclose(out, torch.tensor([R0, R1]))
+
+
+def test_free_bits_clip_small_kl_and_pass_large_kl():
+    same = torch.zeros(2, 3, 4, 5)
+    dyn, rep = S.kl_losses(same.clone().requires_grad_(), same.clone().requires_grad_(), free_bits=1.0)
+    assert dyn.item() == pytest.approx(1.0) and rep.item() == pytest.approx(1.0)
+    post = torch.zeros(1, 1, 4, 5)
+    post[..., 0] = 10.0  # nearly one-hot posterior against a uniform prior: KL ~ 4 * log 5 > 1
+    prior = torch.zeros(1, 1, 4, 5, requires_grad=True)
+    dyn, _ = S.kl_losses(post, prior, free_bits=1.0)
+    assert dyn.item() > 1.0
+    dyn.backward()
+    assert prior.grad.abs().sum() > 0
+    small = torch.zeros(1, 1, 4, 5, requires_grad=True)
+    dyn, _ = S.kl_losses(post * 0.01, small, free_bits=1.0)  # KL below the free bits: no gradient
+    dyn.backward()
+    assert small.grad.abs().sum() == 0
+
+
+# --- RSSM ------------------------------------------------------------------------------------------------
+
+def test_is_first_resets_h_z_and_previous_action():
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    rssm = S.RSSM(embed=6, actions=3, cfg=cfg)
+    T = 5
+    embed = torch.randn(2, T, 6)
+    embed[1, :2] = torch.randn(2, 6)  # different history before the episode start at t=2
+    embed[1, 2:] = embed[0, 2:]
+    action = torch.nn.functional.one_hot(torch.tensor([[0, 1, 2, 0, 1], [2, 2, 0, 0, 1]]), 3).float()
+    is_first = torch.zeros(2, T, dtype=torch.bool)
+    is_first[:, 0] = is_first[:, 2] = True
+    h, _, _ = rssm.observe(embed, action, is_first)
+    # the action stored with x_2 differs between rows (0 vs 2); a reset must ignore it
+    assert torch.allclose(h[0, 2], h[1, 2])
+    fresh_h, _, _ = rssm.observe(embed[:1, 2:], action[:1, 2:], is_first[:1, 2:] | (torch.arange(3) == 0))
+    assert torch.allclose(fresh_h[0, 0], h[0, 2], atol=1e-6)
+    assert not torch.allclose(h[0, 1], h[1, 1])
+
+
+# --- replay windows --------------------------------------------------------------------------------------
+
+def test_windows_never_cross_an_episode_start_and_cover_every_step():
+    rng = np.random.default_rng(0)
+    is_first = rng.random((8, 64)) < 0.05
+    is_first[:, 0] = True
+    windows = S.cut_windows(is_first, 32, rng)
+    covered = np.zeros_like(is_first, dtype=int)
+    for b, start, length in windows:
+        assert 1 <= length <= 32
+        assert not is_first[b, start + 1:start + length].any()
+        covered[b, start:start + length] += 1
+    assert (covered == 1).all()
+    assert len(set(windows[:, 2])) > 10  # varied lengths
+
+
+def test_replay_chunks_start_with_is_first():
+    replay = S.Replay()
+    for i in range(3):
+        replay.add_episode({"is_first": np.array([True] + [False] * 9), "x": np.arange(10) + 10 * i})
+    chunk = replay.sample(50, 4, np.random.default_rng(0))
+    assert chunk["is_first"][:, 0].all()
+    assert (np.diff(chunk["x"], axis=1) == 1).all()  # consecutive steps
+
+
+# --- BabyAI environment and narrator ---------------------------------------------------------------------
+
+def test_babyai_fixed_layout_no_reward_no_termination():
+    env = envs.make_env("babyai", 100)
+    obs, info = env.reset()
+    assert obs["image"].shape == (7, 7, 3) and env.action_space.n == 3
+    assert list(info["narrator_state"][:3]) == [6, 6, 0]  # agent at (6, 6) facing east
+    first = obs["image"].copy()
+    steps = 0
+    for _ in range(200):
+        obs, reward, terminated, truncated, _ = env.step(2)
+        steps += 1
+        assert reward == 0.0 and not terminated
+        if truncated:
+            break
+    assert steps == 64
+    assert (env.reset()[0]["image"] == first).all()
+    assert narrators.babyai_goals(env.objects()) == sorted(
+        ["go to the red key", "go to the yellow key", "go to the green ball", "go to the purple key",
+         "go to the blue ball", "go to the purple box", "go to the red box"])
+
+
+def test_scripted_path_to_the_purple_box():
+    env = envs.make_env("babyai", 100)
+    _, info = env.reset()
+    states = [info["narrator_state"]]
+    for action in [0, 0, 2, 2, 1]:  # left, left (face west), forward x2 to (4, 6), right (face north)
+        states.append(env.step(action)[-1]["narrator_state"])
+    states = np.array(states)
+    assert envs.babyai_goal_reached(states[-1], "purple", "box")
+    assert not envs.babyai_goal_reached(states[:-1], "purple", "box").any()
+    assert narrate_babyai(states) == "i will move and go to the purple box"
+    assert "go to the purple box" not in narrate_babyai(states[:-1])
+
+
+def row(x, y, d, obj=None):
+    """A narrator state: agent at (x, y) facing d, with obj = (colour, type) in front (default: nothing)."""
+    color, kind = obj or ("red", "empty")
+    return [x, y, d, envs.OBJECT_TO_IDX[kind], envs.COLOR_TO_IDX[color]]
+
+
+def test_narrator_on_scripted_trajectories():
+    ball, key = ("blue", "ball"), ("red", "key")
+    assert narrate_babyai([row(1, 1, 0)]) == "i will stay still"
+    assert narrate_babyai([row(1, 1, 0), row(1, 1, 0)]) == "i will stay still"
+    assert narrate_babyai([row(1, 1, 0), row(1, 1, 1)]) == "i will turn in place"
+    assert narrate_babyai([row(1, 1, 0), row(2, 1, 0)]) == "i will move"
+    assert narrate_babyai([row(1, 1, 0, ball)]) == "i will stay still and go to the blue ball"
+    # turning away and back to the same object is one visit; objects are listed in order
+    states = [row(1, 1, 0), row(1, 1, 1, ball), row(1, 1, 2), row(1, 1, 1, ball), row(1, 2, 1, key),
+              row(1, 2, 2), row(1, 2, 1, key), row(1, 1, 1, ball)]
+    assert narrate_babyai(states) == ("i will move and go to the blue ball then go to the red key "
+                                      "then go to the blue ball")
+
+
+def test_tokenizer_round_trip():
+    sentence = "i will move and go to the blue ball then go to the purple box"
+    ids = BABYAI_VOCAB.encode(sentence)
+    assert ids[0] == BOS and ids[-1] == EOS and PAD not in ids
+    assert BABYAI_VOCAB.decode(ids) == sentence
+    assert BABYAI_VOCAB.decode(ids[1:] + [PAD, 5, 6]) == sentence  # everything after EOS is dropped
+
+
+def test_goal_parsing():
+    assert narrators.parse_babyai_goal("Go to the blue ball") == ("blue", "ball")
+    for bad in ("go to the blue dragon", "fetch the blue ball", "go to the ball"):
+        with pytest.raises(ValueError):
+            narrators.parse_babyai_goal(bad)
+
+
+# --- translator ------------------------------------------------------------------------------------------
+
+class ScriptedHead(torch.nn.Module):
+    """Stands in for the translator's output layer: row r says word 3 until step r, then EOS."""
+
+    def __init__(self, vocab):
+        super().__init__()
+        self.vocab, self.calls = vocab, 0
+
+    def forward(self, x):
+        W = x.shape[0]
+        logits = torch.zeros(W, self.vocab)
+        logits[:, 3] = 1.0
+        logits[torch.arange(W) <= self.calls, EOS] = 2.0
+        self.calls += 1
+        return logits
+
+
+def test_greedy_decoding_stops_when_every_sentence_has_ended():
+    cfg = tiny_config()
+    translator = S.Translator(feat=10, vocab=12, cfg=cfg).eval()
+    translator.head = ScriptedHead(12)
+    out = translator.greedy(torch.randn(3, 5, 10), torch.tensor([5, 2, 1]), max_tokens=50)
+    assert translator.head.calls == 3  # not 49: it stopped once the last row emitted EOS
+    assert out.tolist() == [[EOS, PAD, PAD], [3, EOS, PAD], [3, 3, EOS]]
+
+
+def test_kv_cache_decoding_matches_full_recompute():
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    translator = S.Translator(feat=10, vocab=12, cfg=cfg).eval()
+    feats, lengths = torch.randn(4, 6, 10), torch.tensor([6, 3, 1, 4])
+    out = translator.greedy(feats, lengths, max_tokens=8)
+    tokens = torch.full((4, 1), BOS)
+    for _ in range(out.shape[1]):  # no cache: rerun the whole prefix every step
+        nxt = translator(feats, lengths, tokens)[:, -1].argmax(-1, keepdim=True)
+        tokens = torch.cat([tokens, nxt], 1)
+    ended = torch.cumsum(tokens[:, 1:] == EOS, 1) - (tokens[:, 1:] == EOS).long() > 0
+    assert (out == tokens[:, 1:].masked_fill(ended, PAD)).all()
+
+
+def test_translator_loss_buckets_equal_one_padded_batch():
+    torch.manual_seed(0)
+    translator = S.Translator(feat=10, vocab=12, cfg=tiny_config()).eval()
+    feats, lengths = torch.randn(6, 7, 10), torch.tensor([7, 2, 5, 1, 3, 6])
+    tokens = torch.tensor([[BOS, 3, 4, 5, EOS, PAD], [BOS, 3, EOS, PAD, PAD, PAD], [BOS, 3, 4, 5, 6, EOS],
+                           [BOS, EOS, PAD, PAD, PAD, PAD], [BOS, 7, 8, EOS, PAD, PAD], [BOS, 9, EOS, PAD, PAD, PAD]])
+    one = translator.loss(feats, lengths, tokens, buckets=1)
+    assert translator.loss(feats, lengths, tokens, buckets=3).item() == pytest.approx(one.item(), rel=1e-5)
+
+
+def test_detached_translator_sends_no_gradient_into_the_rssm():
+    env = envs.make_env("babyai")
+    rng = np.random.default_rng(0)
+    replay = S.Replay()
+    for ep in S.explore(env, 100, rng):
+        replay.add_episode(ep)
+    for detach in (False, True):
+        cfg = tiny_config(*(["--detach-translator"] if detach else []))
+        wm = S.make_world_model(env, cfg)
+        chunk = replay.sample(2, 16, rng)
+        windows = S.cut_windows(chunk["is_first"], cfg.window, rng)
+        tokens = torch.as_tensor(S.narrate_windows(narrate_babyai, wm.vocab, chunk["narrator_state"], windows,
+                                                   cfg.max_tokens))
+        _, metrics = S.world_model_loss(wm, S.to_torch(chunk, "cpu"), windows, tokens)
+        metrics["loss/trans"].backward()
+        grad = wm.rssm.gru.linear.weight.grad
+        assert (grad is None or grad.abs().sum() == 0) == detach
+
+
+# --- command line ----------------------------------------------------------------------------------------
+
+def run_cli(*args, cwd):
+    return subprocess.run([sys.executable, os.path.abspath("somniloquy.py"), *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
+    run_dir = str(tmp_path / "run")
+    first = run_cli(*TINY, "--run-dir", run_dir, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    assert "translation exact match" in first.stdout and "held-out windows" in first.stdout
+    for name in ("world_model.pt", "wm_metrics.jsonl", "wm_losses.png", "wm_report.json"):
+        assert os.path.exists(os.path.join(run_dir, name))
+    lines = open(os.path.join(run_dir, "wm_metrics.jsonl")).read().splitlines()
+    assert [json.loads(line)["update"] for line in lines] == [2, 4]
+    again = run_cli(*TINY, "--run-dir", run_dir, cwd=tmp_path)
+    assert again.returncode == 0 and "reusing the world model" in again.stdout
+    before = sorted(os.listdir(run_dir))
+    other = run_cli(*TINY, "--deter", "48", "--run-dir", run_dir, cwd=tmp_path)
+    assert other.returncode == 2 and "--deter 32" in other.stderr and "Traceback" not in other.stderr
+    assert sorted(os.listdir(run_dir)) == before
+
+
+@pytest.mark.parametrize("args", [["--env", "atari"], ["--updates", "0"], ["--d-model", "30", "--heads", "4"],
+                                  ["--explore-steps", "abc"]])
+def test_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
+    result = run_cli(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr and "error" in result.stderr
+    assert not os.path.exists(tmp_path / "run")
