@@ -80,7 +80,7 @@ class Config:
     wm_lr: float = flag(3e-4, "world-model and translator learning rate (Adam)")
     batch: int = flag(16, "replayed sequences per update")
     seq_len: int = flag(64, "steps per replayed sequence")
-    updates: int = flag(3000, "world-model updates")
+    updates: int = flag(2000, "world-model updates")
     # translator (Section 4)
     d_model: int = flag(128, "translator width d")
     heads: int = flag(4, "attention heads")
@@ -90,6 +90,7 @@ class Config:
     dropout: float = flag(0.1, "transformer dropout")
     window: int = flag(32, "longest latent window M the translator reads (>= plan horizon + 1)")
     max_tokens: int = flag(96, "longest sentence N in tokens, BOS and EOS included")
+    trans_windows: int = flag(48, "windows per update the translator trains on (a random subset of the cut)")
     beta_trans: float = flag(10.0, "weight of the translation loss in the world-model loss")
     detach_translator: bool = flag(False, "option (b): stop translation gradients at the latents")
     # logging
@@ -101,7 +102,7 @@ class Config:
 WORLD_MODEL_KEYS = ("env", "layout_seed", "seed", "explore_steps", "deter", "stoch", "classes", "hidden",
                     "unimix", "free_bits", "beta_pred", "beta_dyn", "beta_rep", "wm_lr", "batch", "seq_len",
                     "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "dropout", "window",
-                    "max_tokens", "beta_trans", "detach_translator")
+                    "max_tokens", "trans_windows", "beta_trans", "detach_translator")
 
 
 def parse_config(argv=None) -> Config:
@@ -117,7 +118,8 @@ def parse_config(argv=None) -> Config:
     args = parser.parse_args(argv)
     cfg = Config(**vars(args))
     positive = ("explore_steps", "eval_windows", "deter", "stoch", "classes", "hidden", "batch", "seq_len",
-                "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "window", "log_every")
+                "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "window", "trans_windows",
+                "log_every")
     for name in positive:
         if getattr(cfg, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
@@ -424,12 +426,18 @@ class Translator(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
 
     def encode(self, feats, lengths):
-        """T_enc (line 17). feats (W, M, F), lengths (W,) -> memory (W, M, d) and its key mask (W, 1, 1, M)."""
+        """T_enc (line 17). feats (W, M, F), lengths (W,) -> memory (W, M, d) and its key mask (W, 1, 1, M).
+
+        The encoder's self-attention is causal: latent m sees latents 0..m only. Then the encoding of a
+        prefix s_hat_{0:t+1} is the first t+1 rows of the encoding of the whole plan, so one encoder pass
+        serves every prefix the language reward translates (Section 5.1), and padding after a window's end
+        never reaches it.
+        """
         M = feats.shape[1]
         mask = (torch.arange(M, device=feats.device) < lengths.unsqueeze(1))[:, None, None, :]  # (W,1,1,M)
         x = self.drop(self.embed_latent(feats) + self.latent_pos[:M])  # (W, M, d)
         for layer in self.encoder:
-            x = layer(x, mask=mask)
+            x = layer(x, causal=True)
         return self.enc_norm(x), mask
 
     def memory_kv(self, memory):
@@ -616,6 +624,8 @@ def train_world_model(wm, replay, narrate, cfg: Config, rng, log_path=None):
     for update in bar:
         chunk = replay.sample(cfg.batch, cfg.seq_len, rng)  # line 10
         windows = cut_windows(chunk["is_first"], cfg.window, rng)  # line 14
+        if len(windows) > cfg.trans_windows:  # a random subset: the translator's cost grows with W
+            windows = windows[rng.choice(len(windows), cfg.trans_windows, replace=False)]
         tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
                                                  cfg.max_tokens), device=cfg.device)  # line 15
         loss, metrics = loss_fn(wm, to_torch(chunk, cfg.device), windows, tokens)
@@ -697,9 +707,8 @@ def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
     references = [narrate(episodes["narrator_state"][e, s:s + n]) for e, s, n in windows]
     report = {"windows": len(windows)}
     for name, feats in (("posterior", post_feats), ("prior", prior_feats)):
-        ids = torch.cat([wm.translator.greedy(feats[i:i + chunk], lengths[i:i + chunk], cfg.max_tokens).cpu()
-                         for i in range(0, len(windows), chunk)]) if len(windows) else []
-        hyps = [wm.vocab.decode(row) for row in ids]
+        hyps = [wm.vocab.decode(ids) for i in range(0, len(windows), chunk)
+                for ids in wm.translator.greedy(feats[i:i + chunk], lengths[i:i + chunk], cfg.max_tokens).cpu()]
         exact = np.mean([hy == re for hy, re in zip(hyps, references)])
         bleu = np.mean([sentence_bleu4(hy, re) for hy, re in zip(hyps, references)])
         report[name] = {"exact_match": float(exact), "bleu4": float(bleu),
@@ -789,7 +798,6 @@ def main(argv=None):
             print(f"error: {e}", file=sys.stderr)
             return 2
         print(f"reusing the world model in {ckpt_path} (pass --retrain to train a new one)")
-        report = ckpt["report"]
     else:
         os.makedirs(run_dir, exist_ok=True)
         t0 = time.time()
@@ -802,17 +810,21 @@ def main(argv=None):
         history = train_world_model(wm, replay, narrate, cfg, rng, os.path.join(run_dir, "wm_metrics.jsonl"))
         train_s = time.time() - t1
         plot_losses(history, os.path.join(run_dir, "wm_losses.png"))
+        checkpoint = {"settings": world_model_settings(cfg), "state_dict": wm.state_dict(), "vocab": wm.vocab.words,
+                      "timing": {"explore_s": round(explore_s, 1), "train_s": round(train_s, 1),
+                                 "updates_per_s": round(cfg.updates / train_s, 2)}}
+        save_atomic(checkpoint, ckpt_path)  # saved before the evaluation, which a later run can redo
+        print(f"saved {ckpt_path}; exploration {explore_s:.0f} s, training {train_s:.0f} s")
+        ckpt = checkpoint
+    if "report" not in ckpt:
         heldout_rng = np.random.default_rng(cfg.seed + 10_000)  # other actions than the training data
         heldout = stack_episodes([ep for ep in explore(env, 64 * 64, heldout_rng, desc="held-out")
                                   if len(ep["is_first"]) == env.max_steps + 1])
-        report = evaluate_translation(wm, heldout, narrate, cfg, heldout_rng)
-        report.update(explore_s=round(explore_s, 1), train_s=round(train_s, 1),
-                      updates_per_s=round(cfg.updates / train_s, 2))
-        save_atomic({"settings": world_model_settings(cfg), "state_dict": wm.state_dict(),
-                     "vocab": wm.vocab.words, "report": report}, ckpt_path)
+        ckpt["report"] = {**evaluate_translation(wm, heldout, narrate, cfg, heldout_rng), **ckpt["timing"]}
+        save_atomic(ckpt, ckpt_path)
         with open(os.path.join(run_dir, "wm_report.json"), "w") as f:
-            json.dump(report, f, indent=2)
-        print(f"saved {ckpt_path}; exploration {explore_s:.0f} s, training {train_s:.0f} s")
+            json.dump(ckpt["report"], f, indent=2)
+    report = ckpt["report"]
 
     for name in ("posterior", "prior"):
         for ex in report[name]["examples"][:2]:

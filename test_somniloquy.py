@@ -288,3 +288,12 @@ def test_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
     result = run_cli(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr and "error" in result.stderr
     assert not os.path.exists(tmp_path / "run")
+
+
+def test_prefix_encoding_equals_encoding_the_prefix_alone():
+    torch.manual_seed(0)
+    translator = S.Translator(feat=10, vocab=12, cfg=tiny_config()).eval()
+    plan = torch.randn(1, 8, 10)
+    whole, _ = translator.encode(plan, torch.tensor([8]))
+    prefix, _ = translator.encode(plan[:, :3], torch.tensor([3]))
+    assert torch.allclose(whole[:, :3], prefix, atol=1e-5)
