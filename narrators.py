@@ -39,13 +39,14 @@ class Vocab:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# BabyAI GoToLocal: which objects the agent went to (faced while adjacent), in order, and whether it moved.
+# BabyAI GoToLocal: which objects the agent went to (faced while adjacent), in the order it first went to
+# each, and whether it moved. Every sentence has at least 4 words, so sentence BLEU-4 is defined on it.
 # Reaching an object says "go to the <colour> <type>" verbatim, so the paper's substring entailment of a
 # goal such as "go to the blue ball" (Section 5.1) is exact.
 # ---------------------------------------------------------------------------------------------------------
 
 BABYAI_COLORS = ("red", "green", "blue", "purple", "yellow", "grey")
-BABYAI_VOCAB = Vocab("i will move turn in place stay still and go to the then".split()
+BABYAI_VOCAB = Vocab("i will move around turn in place stay still and go to the then".split()
                      + list(BABYAI_COLORS) + list(GOAL_TYPES))
 
 
@@ -53,15 +54,15 @@ def narrate_babyai(states: np.ndarray) -> str:
     """states: (L, 5) narrator states (x, y, dir, front_type, front_color) of consecutive steps, L >= 1."""
     states = np.asarray(states)
     if (states[:, :2] != states[0, :2]).any():
-        sentence = "i will move"
+        sentence = "i will move around"
     elif (states[:, 2] != states[0, 2]).any():
         sentence = "i will turn in place"
     else:
         sentence = "i will stay still"
     visits = []
-    for row in states:  # an object is "gone to" when the agent faces it, and again only after another one
+    for row in states:  # objects faced, in the order of the first time each was faced
         current = front_object(row)
-        if current is not None and (not visits or visits[-1] != current):
+        if current is not None and current not in visits:
             visits.append(current)
     if visits:
         sentence += " and " + " then ".join(f"go to the {color} {obj_type}" for color, obj_type in visits)

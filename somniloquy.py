@@ -391,7 +391,7 @@ class TransformerLayer(nn.Module):
         self.ff = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, ff), nn.GELU(), nn.Linear(ff, d))
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, mask=None, causal=False, memory_kv=None, memory_mask=None, cache=None):
+    def forward(self, x, causal=False, memory_kv=None, memory_mask=None, cache=None):
         """x (W, L, d). With ``cache`` (a dict), x is only the newest position(s) and keys/values of earlier
         positions are read from, and appended to, the cache."""
         y = self.norm1(x)
@@ -401,7 +401,7 @@ class TransformerLayer(nn.Module):
                 k, v = torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 2)
             cache["k"], cache["v"] = k, v
             causal = False  # the newest token may look at everything before it
-        x = x + self.drop(self.self_attn(y, k, v, mask=mask, causal=causal))
+        x = x + self.drop(self.self_attn(y, k, v, causal=causal))
         if self.cross_attn is not None:
             x = x + self.drop(self.cross_attn(self.norm2(x), *memory_kv, mask=memory_mask))
         return x + self.drop(self.ff(x))
@@ -425,27 +425,29 @@ class Translator(nn.Module):
         self.head = nn.Linear(d, vocab)
         self.drop = nn.Dropout(cfg.dropout)
 
-    def encode(self, feats, lengths):
-        """T_enc (line 17). feats (W, M, F), lengths (W,) -> memory (W, M, d) and its key mask (W, 1, 1, M).
+    def encode(self, feats):
+        """T_enc (line 17): feats (W, M, F) -> memory (W, M, d).
 
         The encoder's self-attention is causal: latent m sees latents 0..m only. Then the encoding of a
         prefix s_hat_{0:t+1} is the first t+1 rows of the encoding of the whole plan, so one encoder pass
         serves every prefix the language reward translates (Section 5.1), and padding after a window's end
         never reaches it.
         """
-        M = feats.shape[1]
-        mask = (torch.arange(M, device=feats.device) < lengths.unsqueeze(1))[:, None, None, :]  # (W,1,1,M)
-        x = self.drop(self.embed_latent(feats) + self.latent_pos[:M])  # (W, M, d)
+        x = self.drop(self.embed_latent(feats) + self.latent_pos[:feats.shape[1]])  # (W, M, d)
         for layer in self.encoder:
             x = layer(x, causal=True)
-        return self.enc_norm(x), mask
+        return self.enc_norm(x)
+
+    @staticmethod
+    def memory_mask(lengths, M):
+        return (torch.arange(M, device=lengths.device) < lengths.unsqueeze(1))[:, None, None, :]  # (W,1,1,M)
 
     def memory_kv(self, memory):
         return [layer.cross_attn.keys_values(memory) for layer in self.decoder]
 
     def forward(self, feats, lengths, tokens_in):
         """Teacher forcing (line 18): logits (W, N, V) of the next token given the true tokens before it."""
-        memory, mask = self.encode(feats, lengths)
+        memory, mask = self.encode(feats), self.memory_mask(lengths, feats.shape[1])
         x = self.drop(self.embed_token(tokens_in) + self.token_pos[:tokens_in.shape[1]])  # (W, N, d)
         for layer, kv in zip(self.decoder, self.memory_kv(memory)):
             x = layer(x, causal=True, memory_kv=kv, memory_mask=mask)
@@ -467,29 +469,38 @@ class Translator(nn.Module):
         return total / len(tokens)
 
     @torch.no_grad()
-    def greedy(self, feats, lengths, max_tokens):
-        """Batched greedy decoding with a key/value cache; stops as soon as every sentence has ended.
+    def greedy(self, feats, lengths, max_tokens, rows=None):
+        """Batched greedy decoding with a key/value cache.
 
+        feats (R, M, F) are encoded once; sentence w translates the first lengths[w] latents of row
+        rows[w] (default: one sentence per row), so all prefixes of a plan share one encoder pass. Sentences
+        that have emitted EOS leave the batch, and decoding stops as soon as every sentence has ended.
         Returns (W, n) word ids after BOS, n <= max_tokens - 1, PAD after each sentence's EOS.
         """
-        memory, mask = self.encode(feats, lengths)
-        memory_kv = self.memory_kv(memory)
-        W = feats.shape[0]
+        memory = self.encode(feats)  # (R, M, d)
+        rows = torch.arange(len(feats), device=feats.device) if rows is None else rows
+        memory_kv = [(k[rows], v[rows]) for k, v in self.memory_kv(memory)]  # (W, H, M, d/H) each
+        mask = self.memory_mask(lengths, feats.shape[1])  # (W, 1, 1, M)
+        W = len(rows)
+        out = torch.full((W, max_tokens - 1), PAD, dtype=torch.long, device=feats.device)
+        alive = torch.arange(W, device=feats.device)  # sentences still being written
         tokens = torch.full((W, 1), BOS, dtype=torch.long, device=feats.device)
-        done = torch.zeros(W, dtype=torch.bool, device=feats.device)
         caches = [{} for _ in self.decoder]
-        out = []
         for n in range(max_tokens - 1):
-            x = self.embed_token(tokens) + self.token_pos[n]  # (W, 1, d): only the newest token
+            x = self.embed_token(tokens) + self.token_pos[n]  # (w, 1, d): only the newest token
             for layer, kv, cache in zip(self.decoder, memory_kv, caches):
                 x = layer(x, memory_kv=kv, memory_mask=mask, cache=cache)
-            tokens = self.head(self.dec_norm(x[:, -1])).argmax(-1, keepdim=True)  # (W, 1)
-            tokens = tokens.masked_fill(done.unsqueeze(1), PAD)
-            out.append(tokens)
-            done = done | (tokens.squeeze(1) == EOS)
-            if bool(done.all()):
-                break
-        return torch.cat(out, 1)  # (W, n)
+            tokens = self.head(self.dec_norm(x[:, -1])).argmax(-1, keepdim=True)  # (w, 1)
+            out[alive, n] = tokens[:, 0]
+            going = tokens[:, 0] != EOS  # (w,)
+            if not bool(going.all()):
+                if not bool(going.any()):
+                    break
+                alive, tokens, mask = alive[going], tokens[going], mask[going]
+                memory_kv = [(k[going], v[going]) for k, v in memory_kv]
+                for cache in caches:
+                    cache["k"], cache["v"] = cache["k"][going], cache["v"][going]
+        return out[:, :n + 1]
 
 
 # --- The world model: encoder, RSSM, decoder, reward and continue heads, translator ----------------------

@@ -149,7 +149,7 @@ def test_scripted_path_to_the_purple_box():
     states = np.array(states)
     assert envs.babyai_goal_reached(states[-1], "purple", "box")
     assert not envs.babyai_goal_reached(states[:-1], "purple", "box").any()
-    assert narrate_babyai(states) == "i will move and go to the purple box"
+    assert narrate_babyai(states) == "i will move around and go to the purple box"
     assert "go to the purple box" not in narrate_babyai(states[:-1])
 
 
@@ -164,17 +164,16 @@ def test_narrator_on_scripted_trajectories():
     assert narrate_babyai([row(1, 1, 0)]) == "i will stay still"
     assert narrate_babyai([row(1, 1, 0), row(1, 1, 0)]) == "i will stay still"
     assert narrate_babyai([row(1, 1, 0), row(1, 1, 1)]) == "i will turn in place"
-    assert narrate_babyai([row(1, 1, 0), row(2, 1, 0)]) == "i will move"
+    assert narrate_babyai([row(1, 1, 0), row(2, 1, 0)]) == "i will move around"
     assert narrate_babyai([row(1, 1, 0, ball)]) == "i will stay still and go to the blue ball"
-    # turning away and back to the same object is one visit; objects are listed in order
+    # objects are listed once each, in the order they were first faced
     states = [row(1, 1, 0), row(1, 1, 1, ball), row(1, 1, 2), row(1, 1, 1, ball), row(1, 2, 1, key),
               row(1, 2, 2), row(1, 2, 1, key), row(1, 1, 1, ball)]
-    assert narrate_babyai(states) == ("i will move and go to the blue ball then go to the red key "
-                                      "then go to the blue ball")
+    assert narrate_babyai(states) == "i will move around and go to the blue ball then go to the red key"
 
 
 def test_tokenizer_round_trip():
-    sentence = "i will move and go to the blue ball then go to the purple box"
+    sentence = "i will move around and go to the blue ball then go to the purple box"
     ids = BABYAI_VOCAB.encode(sentence)
     assert ids[0] == BOS and ids[-1] == EOS and PAD not in ids
     assert BABYAI_VOCAB.decode(ids) == sentence
@@ -191,18 +190,18 @@ def test_goal_parsing():
 # --- translator ------------------------------------------------------------------------------------------
 
 class ScriptedHead(torch.nn.Module):
-    """Stands in for the translator's output layer: row r says word 3 until step r, then EOS."""
+    """Stands in for the translator's output layer: the first sentence still in the batch says EOS, the
+    others say word 3. It records the batch size of every call."""
 
     def __init__(self, vocab):
         super().__init__()
-        self.vocab, self.calls = vocab, 0
+        self.vocab, self.sizes = vocab, []
 
     def forward(self, x):
-        W = x.shape[0]
-        logits = torch.zeros(W, self.vocab)
+        self.sizes.append(x.shape[0])
+        logits = torch.zeros(x.shape[0], self.vocab)
         logits[:, 3] = 1.0
-        logits[torch.arange(W) <= self.calls, EOS] = 2.0
-        self.calls += 1
+        logits[0, EOS] = 2.0
         return logits
 
 
@@ -211,8 +210,20 @@ def test_greedy_decoding_stops_when_every_sentence_has_ended():
     translator = S.Translator(feat=10, vocab=12, cfg=cfg).eval()
     translator.head = ScriptedHead(12)
     out = translator.greedy(torch.randn(3, 5, 10), torch.tensor([5, 2, 1]), max_tokens=50)
-    assert translator.head.calls == 3  # not 49: it stopped once the last row emitted EOS
+    assert translator.head.sizes == [3, 2, 1]  # 3 steps, not 49; ended sentences left the batch
     assert out.tolist() == [[EOS, PAD, PAD], [3, EOS, PAD], [3, 3, EOS]]
+
+
+def test_prefix_decoding_equals_decoding_each_prefix_alone():
+    torch.manual_seed(0)
+    translator = S.Translator(feat=10, vocab=12, cfg=tiny_config()).eval()
+    plans = torch.randn(2, 6, 10)
+    rows, lengths = torch.tensor([0, 0, 1, 1]), torch.tensor([2, 6, 3, 5])
+    together = translator.greedy(plans, lengths, max_tokens=10, rows=rows)
+    for w in range(4):
+        alone = translator.greedy(plans[rows[w]:rows[w] + 1, :lengths[w]], lengths[w:w + 1], max_tokens=10)
+        assert together[w, :alone.shape[1]].tolist() == alone[0].tolist()
+        assert (together[w, alone.shape[1]:] == PAD).all()
 
 
 def test_kv_cache_decoding_matches_full_recompute():
@@ -294,6 +305,5 @@ def test_prefix_encoding_equals_encoding_the_prefix_alone():
     torch.manual_seed(0)
     translator = S.Translator(feat=10, vocab=12, cfg=tiny_config()).eval()
     plan = torch.randn(1, 8, 10)
-    whole, _ = translator.encode(plan, torch.tensor([8]))
-    prefix, _ = translator.encode(plan[:, :3], torch.tensor([3]))
+    whole, prefix = translator.encode(plan), translator.encode(plan[:, :3])
     assert torch.allclose(whole[:, :3], prefix, atol=1e-5)
