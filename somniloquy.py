@@ -93,6 +93,23 @@ class Config:
     trans_windows: int = flag(48, "windows per update the translator trains on (a random subset of the cut)")
     beta_trans: float = flag(10.0, "weight of the translation loss in the world-model loss")
     detach_translator: bool = flag(False, "option (b): stop translation gradients at the latents")
+    # language goal -> reward -> policy (Section 5, Algorithm 2)
+    goal: str = flag("", "language goal, e.g. 'go to the blue ball' (empty: train and report the world model only)")
+    reward: str = flag("translation", "how imagined states are rewarded: translation (first prefix entailing the "
+                       "goal, the paper's), naive (whole plan), extrinsic (reward head on the true goal test)",
+                       choices=["translation", "naive", "extrinsic"])
+    world_model: str = flag("", "a saved world_model.pt to use (default: the run directory's, trained if missing)")
+    policy_updates: int = flag(500, "actor-critic updates inside the frozen world model")
+    horizon: int = flag(31, "imagined steps per rollout; also the step limit of real evaluation episodes")
+    imag_batch: int = flag(64, "imagined rollouts per policy update, all from the start state")
+    actor_lr: float = flag(1e-4, "actor learning rate (Adam)")
+    critic_lr: float = flag(1e-4, "critic learning rate (Adam)")
+    entropy: float = flag(3e-4, "entropy bonus on the normalised advantage")
+    gamma: float = flag(0.997, "discount")
+    lam: float = flag(0.95, "lambda of the lambda-returns")
+    eval_every: int = flag(25, "policy updates between real-environment evaluations")
+    eval_episodes: int = flag(10, "real episodes per evaluation")
+    plan_len: int = flag(15, "imagined steps of a plan in the plan-translation evaluation")
     # logging
     log_every: int = flag(50, "updates between metric lines")
     compile: bool = flag(False, "torch.compile the world-model loss (pays off only on long runs)")
@@ -119,7 +136,7 @@ def parse_config(argv=None) -> Config:
     cfg = Config(**vars(args))
     positive = ("explore_steps", "eval_windows", "deter", "stoch", "classes", "hidden", "batch", "seq_len",
                 "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "window", "trans_windows",
-                "log_every")
+                "log_every", "policy_updates", "horizon", "imag_batch", "eval_every", "eval_episodes", "plan_len")
     for name in positive:
         if getattr(cfg, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
@@ -131,6 +148,9 @@ def parse_config(argv=None) -> Config:
         parser.error("--unimix and --dropout must lie in [0, 1)")
     if cfg.explore_steps < cfg.seq_len:
         parser.error(f"--explore-steps ({cfg.explore_steps}) must be at least --seq-len ({cfg.seq_len})")
+    if cfg.horizon + 1 > cfg.window or cfg.plan_len + 1 > cfg.window:
+        parser.error(f"--horizon and --plan-len must be below --window ({cfg.window}): the translator reads "
+                     "at most --window latent states")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error("--device cuda asked for, but torch sees no CUDA device")
     return cfg
@@ -310,12 +330,16 @@ class RSSM(nn.Module):
         z = embed.new_zeros(B, self.S * self.K)
         hs, zs, logits = [], [], []
         for t in range(T):
-            keep = (1.0 - is_first[:, t].float()).unsqueeze(-1)  # (B, 1)
-            h = self.step(h * keep, z * keep, action[:, t] * keep)  # (B, D)
-            post = self.logits(self.posterior_net(torch.cat([h, embed[:, t]], -1)))  # (B, S, K)
-            z = self.sample(post)  # (B, S*K)
+            h, z, post = self.observe_step(h, z, action[:, t], embed[:, t], is_first[:, t])
             hs.append(h), zs.append(z), logits.append(post)
         return torch.stack(hs, 1), torch.stack(zs, 1), torch.stack(logits, 1)
+
+    def observe_step(self, h, z, action, embed, is_first):
+        """One filtering step: (B, D), (B, S*K), (B, A), (B, E), (B,) -> h_t, z_t, posterior logits."""
+        keep = (1.0 - is_first.float()).unsqueeze(-1)  # (B, 1)
+        h = self.step(h * keep, z * keep, action * keep)  # (B, D)
+        post = self.logits(self.posterior_net(torch.cat([h, embed], -1)))  # (B, S, K)
+        return h, self.sample(post), post
 
     def imagine(self, h, z, actions):
         """Open-loop prior rollout: start (W, D), (W, S*K); actions (W, L, A) one-hot -> h, z (W, L, ...)."""
@@ -357,6 +381,24 @@ class TwoHotHead(nn.Module):
 
     def predict(self, feat):
         return two_hot_decode(self(feat))  # (...)
+
+
+class Actor(nn.Module):
+    """pi(a_t | s_hat_t) over discrete actions, with DreamerV3's 1% uniform mix."""
+
+    def __init__(self, feat, actions, hidden, unimix=0.01):
+        super().__init__()
+        self.net, self.actions, self.unimix = mlp(feat, hidden, actions, layers=2), actions, unimix
+
+    def log_probs(self, feat):
+        probs = self.net(feat).softmax(-1)  # (..., A)
+        return torch.log((1 - self.unimix) * probs + self.unimix / self.actions)  # (..., A)
+
+    def sample(self, feat):
+        return torch.multinomial(self.log_probs(feat).exp().reshape(-1, self.actions), 1).view(feat.shape[:-1])
+
+    def greedy(self, feat):
+        return self.log_probs(feat).argmax(-1)  # (...)
 
 
 # --- Translator (Section 4): linear latent embedding f_phi, transformer encoder T_enc, decoder T_dec -----
@@ -675,7 +717,207 @@ def plot_losses(history, path):
 
 
 # =========================================================================================================
-# 6. Evaluation: translations of held-out windows vs the narration of what truly happened
+# 6. From language goals to reward, and a policy learnt inside the frozen world model (Section 5, Alg. 2)
+# =========================================================================================================
+
+class PosteriorFilter:
+    """The posterior state (h_t, z_t) of a real episode, updated one observation at a time (Alg. 1 lines 4-5)."""
+
+    def __init__(self, wm):
+        self.wm = wm
+
+    def _update(self, obs, action, is_first):
+        wm, device = self.wm, self.wm.cfg.device
+        x = {k: torch.as_tensor(np.asarray(obs[k]), device=device)[None, None] for k in ("image", "direction")}
+        embed = wm.encoder(x)[:, 0]  # (1, E)
+        a = F.one_hot(torch.tensor([action], device=device), wm.actions).float()  # (1, A)
+        self.h, self.z, self.post = wm.rssm.observe_step(self.h, self.z, a, embed,
+                                                         torch.tensor([is_first], device=device))
+
+    @torch.no_grad()
+    def reset(self, obs):
+        rssm = self.wm.rssm
+        self.h = torch.zeros(1, rssm.D, device=self.wm.cfg.device)
+        self.z = torch.zeros(1, rssm.S * rssm.K, device=self.wm.cfg.device)
+        self._update(obs, 0, True)
+        return self
+
+    @torch.no_grad()
+    def step(self, obs, action):
+        self._update(obs, action, False)
+
+    @property
+    def feat(self):
+        return torch.cat([self.h, self.z], -1)  # (1, F)
+
+
+def start_state(wm, obs, batch):
+    """Posterior of the (fixed) start state: h_0 (B, D) and B samples z_0 (B, S*K) (Alg. 2 input s_hat_0)."""
+    f = PosteriorFilter(wm).reset(obs)
+    return f.h.expand(batch, -1), wm.rssm.sample(f.post.expand(batch, -1, -1))
+
+
+@torch.no_grad()
+def imagine(wm, actor, h, z, horizon, greedy=False):
+    """Algorithm 2 line 3, model_rollout: H steps of the policy in the prior.
+
+    Returns feats (B, H+1, F) of s_hat_0..s_hat_H and actions (B, H); a_t leads from s_hat_t to s_hat_{t+1}.
+    """
+    feats, actions = [torch.cat([h, z], -1)], []
+    for _ in range(horizon):
+        a = actor.greedy(feats[-1]) if greedy else actor.sample(feats[-1])  # (B,)
+        h = wm.rssm.step(h, z, F.one_hot(a, wm.actions).float())  # (B, D)
+        z = wm.rssm.sample(wm.rssm.prior(h))  # (B, S*K)
+        feats.append(torch.cat([h, z], -1)), actions.append(a)
+    return torch.stack(feats, 1), torch.stack(actions, 1)
+
+
+def entails(ids, goal_ids):
+    """The paper's entailment: the goal is a substring of the translation (here: of its word ids).
+    ids (W, n), goal_ids (k,) -> (W,) bool."""
+    k = len(goal_ids)
+    if ids.shape[1] < k:
+        return torch.zeros(len(ids), dtype=torch.bool, device=ids.device)
+    return (ids.unfold(1, k, 1) == goal_ids.to(ids.device)).all(-1).any(-1)
+
+
+def first_hit_reward(hit):
+    """Section 5.1: reward 1 at the first s_t whose prefix translation entails the goal, continues 0 from there.
+
+    hit (B, H+1) bool: f_trans(s_hat_{0:t+1}) entails the goal.
+        t          0    1    2    3    4
+        hit        0    0    1    1    0      (later prefixes still hold the goal phrase, or not: ignored)
+        reward     0    0    1    0    0
+        cont       1    1    0    0    0      s_2 is terminal: nothing after it earns or costs anything
+    Returns reward, cont (B, H+1) float.
+    """
+    reached = torch.cumsum(hit.long(), 1) > 0  # (B, H+1)
+    before = F.pad(reached[:, :-1], (1, 0))  # reached at an earlier step
+    return (reached & ~before).float(), (~reached).float()
+
+
+def translation_reward(wm, feats, goal_ids):
+    """All B x H prefixes s_hat_{0:t+1}, t = 1..H, translated in one batched greedy call (Alg. 2 lines 5-13)."""
+    B, L, _ = feats.shape
+    lengths = torch.arange(2, L + 1, device=feats.device).repeat(B)  # (B*H,)
+    rows = torch.arange(B, device=feats.device).repeat_interleave(L - 1)  # (B*H,)
+    hit = entails(wm.translator.greedy(feats, lengths, wm.cfg.max_tokens, rows), goal_ids).view(B, L - 1)
+    hit = F.pad(hit, (1, 0))  # (B, H+1): s_hat_0 alone is the start state, never rewarded
+    return first_hit_reward(hit)
+
+
+def naive_reward(wm, feats, goal_ids):
+    """The paper's naive language reward: translate the whole plan, reward 1 at its last state if it entails
+    the goal; no termination."""
+    B, L, _ = feats.shape
+    hit = entails(wm.translator.greedy(feats, torch.full((B,), L, device=feats.device), wm.cfg.max_tokens),
+                  goal_ids)  # (B,)
+    reward = torch.zeros(B, L, device=feats.device)
+    reward[:, -1] = hit.float()
+    return reward, torch.ones_like(reward)
+
+
+@torch.no_grad()
+def posterior_features(wm, flat, chunk=650):
+    """Posterior feats (N, F) of every stored step of a flat replay, filtered in chunks (is_first resets)."""
+    n = len(flat["is_first"])
+    out = []
+    for i in range(0, n, chunk * 32):
+        part = {k: v[i:i + chunk * 32] for k, v in flat.items()}
+        m = len(part["is_first"])
+        pad = -m % chunk
+        part = {k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for k, v in part.items()}
+        batch = {k: v.reshape(-1, chunk, *v.shape[1:]) for k, v in part.items()}
+        batch["is_first"] = batch["is_first"].copy()
+        batch["is_first"][:, 0] = True
+        feat, _, _ = wm.observe(to_torch(batch, wm.cfg.device))
+        out.append(feat.flatten(0, 1)[:m])
+    return torch.cat(out)  # (N, F)
+
+
+def train_extrinsic_reward(wm, flat, goal_obj, cfg, rng, updates=1000, batch=1024):
+    """The paper's 'extrinsic' baseline: label the exploration data with the true goal test and train a
+    reward head on the frozen latents. The reward of arriving in s_t is whether s_t satisfies the goal."""
+    feats = posterior_features(wm, flat)  # (N, F)
+    labels = torch.as_tensor(envs.babyai_goal_reached(flat["narrator_state"], *goal_obj), dtype=torch.float32,
+                             device=cfg.device)  # (N,)
+    head = TwoHotHead(feats.shape[1], cfg.hidden).to(cfg.device)
+    opt = torch.optim.Adam(head.parameters(), lr=3e-4)
+    for _ in range(updates):
+        idx = torch.as_tensor(rng.integers(0, len(feats), batch), device=cfg.device)
+        loss = head.loss(feats[idx], labels[idx]).mean()
+        opt.zero_grad(), loss.backward(), opt.step()
+    return head.requires_grad_(False), float(labels.mean())
+
+
+class ReturnScale:
+    """DreamerV3's return normalisation: EMAs (rate 0.01) of the 5th and 95th percentile of the lambda-returns;
+    advantages are divided by max(1, P95 - P05), so small returns are not blown up."""
+
+    def __init__(self, rate=0.01):
+        self.rate, self.low, self.high = rate, 0.0, 0.0
+
+    def update(self, returns):
+        low, high = torch.quantile(returns.detach().flatten().float(),
+                                   torch.tensor([0.05, 0.95], device=returns.device)).tolist()
+        self.low += self.rate * (low - self.low)
+        self.high += self.rate * (high - self.high)
+        return max(1.0, self.high - self.low)
+
+
+class ActorCritic(nn.Module):
+    """DreamerV3's actor-critic: REINFORCE on normalised lambda-return advantages with an entropy bonus, and a
+    two-hot critic regularised towards its slow EMA copy."""
+
+    def __init__(self, feat, actions, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        self.actor = Actor(feat, actions, cfg.hidden)
+        self.critic = TwoHotHead(feat, cfg.hidden)
+        self.slow_critic = TwoHotHead(feat, cfg.hidden).requires_grad_(False)
+        self.slow_critic.load_state_dict(self.critic.state_dict())
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=1e-5)
+        self.scale = ReturnScale()
+
+    def update(self, feats, actions, reward, cont):
+        """feats (B, H+1, F) and actions (B, H) from imagination; reward, cont (B, H+1) indexed by state.
+
+        Weights: s_t counts with prod_{k=1..t} gamma * c_k, so s_0 counts fully, and a terminal state and
+        everything after it not at all:
+            t          0    1    2    3
+            cont       1    1    0    0
+            weight     1    g    0    0
+        """
+        cfg = self.cfg
+        with torch.no_grad():
+            value = self.critic.predict(feats)  # (B, H+1)
+            slow = self.slow_critic.predict(feats)  # (B, H+1)
+            ret = lambda_return(reward, cont, value, cfg.lam, cfg.gamma)  # (B, H)
+            weight = torch.cumprod(cfg.gamma * cont, 1) / cfg.gamma  # (B, H+1); cont_0 = 1
+            weight = weight[:, :-1]  # (B, H)
+            scale = self.scale.update(ret)
+            adv = (ret - value[:, :-1]) / scale  # (B, H)
+        logp = self.actor.log_probs(feats[:, :-1])  # (B, H, A)
+        logp_a = logp.gather(-1, actions.unsqueeze(-1)).squeeze(-1)  # (B, H)
+        entropy = -(logp.exp() * logp).sum(-1)  # (B, H)
+        actor_loss = -(weight * (logp_a * adv + cfg.entropy * entropy)).mean()
+        critic_loss = (weight * (self.critic.loss(feats[:, :-1], ret)
+                                 + self.critic.loss(feats[:, :-1], slow[:, :-1]))).mean()
+        for opt, loss, net in ((self.actor_opt, actor_loss, self.actor), (self.critic_opt, critic_loss, self.critic)):
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(net.parameters(), 100.0)
+            opt.step()
+        with torch.no_grad():
+            for p, q in zip(self.critic.parameters(), self.slow_critic.parameters()):
+                q.lerp_(p, 0.02)
+        return {"actor_loss": actor_loss.item(), "critic_loss": critic_loss.item(),
+                "entropy": entropy.mean().item(), "return_scale": scale}
+
+
+# =========================================================================================================
+# 7. Evaluation: translations of held-out windows vs the narration of what truly happened
 # =========================================================================================================
 
 def sentence_bleu4(hypothesis, reference):
@@ -729,8 +971,63 @@ def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
     return report
 
 
+@torch.no_grad()
+def evaluate_policy(env, wm, actor, goal_obj, horizon, episodes):
+    """Real-environment success (Section 6.1.2): episodes of at most ``horizon`` steps with the policy's
+    sampled actions; success = facing the goal object at some step."""
+    successes, f = 0, PosteriorFilter(wm)
+    for _ in range(episodes):
+        obs, info = env.reset()
+        f.reset(obs)
+        for _ in range(horizon):
+            if envs.babyai_goal_reached(info["narrator_state"], *goal_obj):
+                break
+            action = int(actor.sample(f.feat))
+            obs, _, _, _, info = env.step(action)
+            f.step(obs, action)
+        successes += bool(envs.babyai_goal_reached(info["narrator_state"], *goal_obj))
+    return successes
+
+
+@torch.no_grad()
+def evaluate_plans(env, wm, actor, narrate, cfg: Config, goal_obj=None, episodes=1):
+    """Plan translation vs plan execution (supplementary Algorithm 1, research question 1).
+
+    From the posterior of the current real state, imagine ``plan_len`` steps with the greedy actor and
+    translate the plan (what the agent says before acting); execute the same actions open-loop in the real
+    env and narrate the real states; score sentence BLEU-4; start the next plan from the new real state;
+    repeat until the episode ends (step limit ``horizon``, or the goal reached). A plan cut short by the
+    episode's end is scored on the translation of its executed prefix.
+    """
+    plans, f = [], PosteriorFilter(wm)
+    for _ in range(episodes):
+        obs, info = env.reset()
+        f.reset(obs)
+        steps, done = 0, False
+        while not done:
+            feats, actions = imagine(wm, actor, f.h, f.z, cfg.plan_len, greedy=True)  # (1, P+1, F), (1, P)
+            said = wm.vocab.decode(wm.translator.greedy(feats, torch.tensor([feats.shape[1]]), cfg.max_tokens)[0])
+            states = [info["narrator_state"]]
+            for action in actions[0].tolist():
+                obs, _, terminated, truncated, info = env.step(action)
+                f.step(obs, action)
+                states.append(info["narrator_state"])
+                steps += 1
+                done = terminated or truncated or steps >= cfg.horizon or (
+                    goal_obj is not None and bool(envs.babyai_goal_reached(info["narrator_state"], *goal_obj)))
+                if done:
+                    break
+            n = len(states)
+            scored = said if n == feats.shape[1] else wm.vocab.decode(
+                wm.translator.greedy(feats[:, :n], torch.tensor([n]), cfg.max_tokens)[0])
+            narration = narrate(np.array(states))
+            plans.append({"steps": n - 1, "plan": said, "translation": scored, "narration": narration,
+                          "bleu4": sentence_bleu4(scored, narration)})
+    return plans
+
+
 # =========================================================================================================
-# 7. Exploration, checkpoints, main()
+# 8. Exploration, checkpoints, main()
 # =========================================================================================================
 
 def explore(env, steps, rng, desc="explore"):
@@ -764,21 +1061,6 @@ def world_model_settings(cfg: Config) -> dict:
     return {k: getattr(cfg, k) for k in WORLD_MODEL_KEYS}
 
 
-def load_world_model(path, cfg: Config, env):
-    """Load a saved world model, refusing one trained with other settings."""
-    ckpt = torch.load(path, map_location=cfg.device, weights_only=False)
-    saved = ckpt.get("settings", {})
-    wanted = world_model_settings(cfg)
-    diff = [f"--{k.replace('_', '-')} {saved.get(k)!r} (asked {v!r})" for k, v in wanted.items()
-            if saved.get(k) != v]
-    if diff:
-        raise CheckpointMismatch(f"{path} was trained with other settings: " + ", ".join(diff)
-                                 + ". Pass --retrain to replace it or --run-dir to keep both.")
-    wm = make_world_model(env, cfg)
-    wm.load_state_dict(ckpt["state_dict"])
-    return wm, ckpt
-
-
 class CheckpointMismatch(Exception):
     pass
 
@@ -787,56 +1069,65 @@ def make_world_model(env, cfg: Config):
     return WorldModel(env.observation_space, env.action_space.n, narrators.BABYAI_VOCAB, cfg).to(cfg.device)
 
 
+def load_world_model(path, cfg: Config, env, adopt=False):
+    """Load a saved world model. A checkpoint trained with other settings is refused, unless ``adopt``
+    (an explicitly named checkpoint): then its settings replace cfg's, and only another environment or
+    layout is refused. Returns the model, the checkpoint and the config in force."""
+    ckpt = torch.load(path, map_location=cfg.device, weights_only=False)
+    saved = ckpt.get("settings", {})
+    keys = ("env", "layout_seed") if adopt else WORLD_MODEL_KEYS
+    diff = [f"--{k.replace('_', '-')} {saved.get(k)!r} (asked {getattr(cfg, k)!r})" for k in keys
+            if saved.get(k) != getattr(cfg, k)]
+    if diff:
+        raise CheckpointMismatch(f"{path} was trained with other settings: " + ", ".join(diff)
+                                 + ("" if adopt else ". Pass --retrain to replace it or --run-dir to keep both."))
+    cfg = dataclasses.replace(cfg, **saved)
+    wm = make_world_model(env, cfg)
+    wm.load_state_dict(ckpt["state_dict"])
+    return wm, ckpt, cfg
+
+
 def save_atomic(obj, path):
     tmp = path + ".tmp"
     torch.save(obj, tmp)
     os.replace(tmp, path)
 
 
-def main(argv=None):
-    cfg = parse_config(argv)
-    run_dir = cfg.run_dir or os.path.join("runs", f"{cfg.env}-layout{cfg.layout_seed}")
+def world_model_phase(cfg: Config, env, narrate, run_dir, rng):
+    """Section 6.1.2, first half: explore reward-free, train world model + translator, save, report."""
     ckpt_path = os.path.join(run_dir, "world_model.pt")
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    env = envs.make_env(cfg.env, cfg.layout_seed)
-    narrate = narrators.narrate_babyai
-
-    if os.path.exists(ckpt_path) and not cfg.retrain:
-        try:
-            wm, ckpt = load_world_model(ckpt_path, cfg, env)
-        except CheckpointMismatch as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        print(f"reusing the world model in {ckpt_path} (pass --retrain to train a new one)")
+    if cfg.world_model or (os.path.exists(ckpt_path) and not cfg.retrain):
+        path = cfg.world_model or ckpt_path
+        wm, ckpt, cfg = load_world_model(path, cfg, env, adopt=bool(cfg.world_model))
+        print(f"reusing the world model in {path}" + ("" if cfg.world_model else " (pass --retrain to train a new one)"))
     else:
         os.makedirs(run_dir, exist_ok=True)
+        path = ckpt_path
         t0 = time.time()
         replay = Replay()
         for ep in explore(env, cfg.explore_steps, rng):
             replay.add_episode(ep)
+        np.savez_compressed(os.path.join(run_dir, "replay.npz"), **replay.flat)  # for the extrinsic baseline
         explore_s = time.time() - t0
         wm = make_world_model(env, cfg)
         t1 = time.time()
         history = train_world_model(wm, replay, narrate, cfg, rng, os.path.join(run_dir, "wm_metrics.jsonl"))
         train_s = time.time() - t1
         plot_losses(history, os.path.join(run_dir, "wm_losses.png"))
-        checkpoint = {"settings": world_model_settings(cfg), "state_dict": wm.state_dict(), "vocab": wm.vocab.words,
-                      "timing": {"explore_s": round(explore_s, 1), "train_s": round(train_s, 1),
-                                 "updates_per_s": round(cfg.updates / train_s, 2)}}
-        save_atomic(checkpoint, ckpt_path)  # saved before the evaluation, which a later run can redo
-        print(f"saved {ckpt_path}; exploration {explore_s:.0f} s, training {train_s:.0f} s")
-        ckpt = checkpoint
+        ckpt = {"settings": world_model_settings(cfg), "state_dict": wm.state_dict(), "vocab": wm.vocab.words,
+                "timing": {"explore_s": round(explore_s, 1), "train_s": round(train_s, 1),
+                           "updates_per_s": round(cfg.updates / train_s, 2)}}
+        save_atomic(ckpt, path)  # saved before the evaluation, which a later run can redo
+        print(f"saved {path}; exploration {explore_s:.0f} s, training {train_s:.0f} s")
     if "report" not in ckpt:
         heldout_rng = np.random.default_rng(cfg.seed + 10_000)  # other actions than the training data
         heldout = stack_episodes([ep for ep in explore(env, 64 * 64, heldout_rng, desc="held-out")
                                   if len(ep["is_first"]) == env.max_steps + 1])
         ckpt["report"] = {**evaluate_translation(wm, heldout, narrate, cfg, heldout_rng), **ckpt["timing"]}
-        save_atomic(ckpt, ckpt_path)
-        with open(os.path.join(run_dir, "wm_report.json"), "w") as f:
+        save_atomic(ckpt, path)
+        with open(os.path.join(os.path.dirname(path), "wm_report.json"), "w") as f:
             json.dump(ckpt["report"], f, indent=2)
     report = ckpt["report"]
-
     for name in ("posterior", "prior"):
         for ex in report[name]["examples"][:2]:
             print(f"  [{name}] narration:   {ex['narration']}\n  [{name}] translation: {ex['translation']}")
@@ -844,6 +1135,107 @@ def main(argv=None):
         r = report[name]
         print(f"translation exact match {100 * r['exact_match']:.1f}%, BLEU-4 {r['bleu4']:.2f} "
               f"on {report['windows']} held-out windows, {what}")
+    return wm.eval().requires_grad_(False), cfg, path
+
+
+def policy_phase(wm, cfg: Config, env, narrate, goal_obj, wm_path, rng):
+    """Section 6.1.2, second half (Algorithm 2): a fresh actor-critic for one goal, trained only inside the
+    frozen world model, evaluated in the real environment every ``eval_every`` updates."""
+    out_dir = os.path.join(os.path.dirname(wm_path), f"policy-{cfg.goal.replace(' ', '_')}-{cfg.reward}")
+    os.makedirs(out_dir, exist_ok=True)
+    goal_ids = torch.tensor(wm.vocab.encode(cfg.goal)[1:-1], device=cfg.device)
+    if cfg.reward == "extrinsic":
+        replay_path = os.path.join(os.path.dirname(wm_path), "replay.npz")
+        head, rate = train_extrinsic_reward(wm, dict(np.load(replay_path)), goal_obj, cfg, rng)
+        print(f"extrinsic reward head trained on {replay_path} (goal test true on {100 * rate:.2f}% of steps)")
+    ac = ActorCritic(wm.cfg.deter + wm.cfg.stoch * wm.cfg.classes, wm.actions, cfg).to(cfg.device)
+    obs0, _ = env.reset()
+    history, start = [], time.time()
+    log = open(os.path.join(out_dir, "policy_metrics.jsonl"), "w")
+    bar = tqdm(range(1, cfg.policy_updates + 1), desc=f"policy ({cfg.reward})", unit="upd", dynamic_ncols=True)
+    for update in bar:
+        h, z = start_state(wm, obs0, cfg.imag_batch)
+        feats, actions = imagine(wm, ac.actor, h, z, cfg.horizon)  # (B, H+1, F), (B, H)
+        if cfg.reward == "translation":
+            reward, cont = translation_reward(wm, feats, goal_ids)
+        elif cfg.reward == "naive":
+            reward, cont = naive_reward(wm, feats, goal_ids)
+        else:
+            with torch.no_grad():
+                reward = head.predict(feats)  # (B, H+1)
+            reward[:, 0], cont = 0.0, torch.ones_like(reward)
+        modelled = float(((reward > 0.5).any(1)).float().mean())  # the paper's modelled success (Figure 4)
+        row = {"update": update, "modelled_success": round(modelled, 4),
+               **{k: round(v, 5) for k, v in ac.update(feats, actions, reward, cont).items()}}
+        if update % cfg.eval_every == 0 or update == cfg.policy_updates:
+            row["real_success"] = evaluate_policy(env, wm, ac.actor, goal_obj, cfg.horizon, cfg.eval_episodes)
+            bar.set_postfix(modelled=row["modelled_success"], real=f"{row['real_success']}/{cfg.eval_episodes}")
+        row["time_s"] = round(time.time() - start, 1)
+        history.append(row)
+        log.write(json.dumps(row) + "\n")
+    log.close()
+    plot_success(history, cfg, os.path.join(out_dir, "success.png"))
+    plans = evaluate_plans(env, wm, ac.actor, narrate, cfg, goal_obj)
+    real = history[-1]["real_success"]
+    report = {"goal": cfg.goal, "reward": cfg.reward, "real_success": real, "episodes": cfg.eval_episodes,
+              "first_full_success_update": next((r["update"] for r in history
+                                                 if r.get("real_success") == cfg.eval_episodes), None),
+              "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plans,
+              "policy_s": round(time.time() - start, 1)}
+    torch.save({"settings": dataclasses.asdict(cfg), "actor": ac.actor.state_dict(),
+                "critic": ac.critic.state_dict()}, os.path.join(out_dir, "policy.pt"))
+    with open(os.path.join(out_dir, "report.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    print("the agent's plan, said before acting  ->  what then happened:")
+    for p in plans:
+        print(f"  [{p['steps']:2d} steps] {p['plan']}\n             -> {p['narration']}   (BLEU-4 {p['bleu4']:.2f})")
+    print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f}; policy, metrics and success.png in {out_dir}")
+    print(f"real success {real}/{cfg.eval_episodes}")
+    return report
+
+
+def plot_success(history, cfg: Config, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot([r["update"] for r in history], [r["modelled_success"] for r in history], label="modelled")
+    evals = [r for r in history if "real_success" in r]
+    ax.plot([r["update"] for r in evals], [r["real_success"] / cfg.eval_episodes for r in evals], "o-",
+            label="real")
+    ax.set_xlabel("policy update"), ax.set_ylabel("success rate"), ax.set_ylim(-0.05, 1.05)
+    ax.set_title(f"{cfg.goal} ({cfg.reward})"), ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None):
+    cfg = parse_config(argv)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    env = envs.make_env(cfg.env, cfg.layout_seed)
+    narrate = narrators.narrate_babyai
+    goal_obj = None
+    if cfg.goal:  # refuse a goal the narrator can never say before anything is trained or written
+        offered = narrators.babyai_goals(env.objects())
+        cfg = dataclasses.replace(cfg, goal=" ".join(cfg.goal.lower().split()))
+        if cfg.goal not in offered:
+            print(f"error: the narrator can never say {cfg.goal!r} in layout {cfg.layout_seed}; "
+                  f"this layout offers: {', '.join(offered)}", file=sys.stderr)
+            return 2
+        goal_obj = narrators.parse_babyai_goal(cfg.goal)
+    if cfg.world_model and not os.path.isfile(cfg.world_model):
+        print(f"error: --world-model {cfg.world_model!r} is not a file", file=sys.stderr)
+        return 2
+    run_dir = cfg.run_dir or os.path.join("runs", f"{cfg.env}-layout{cfg.layout_seed}")
+    try:
+        wm, cfg, wm_path = world_model_phase(cfg, env, narrate, run_dir, rng)
+    except CheckpointMismatch as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if goal_obj is not None:
+        policy_phase(wm, cfg, env, narrate, goal_obj, wm_path, rng)
     return 0
 
 
