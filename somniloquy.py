@@ -433,20 +433,34 @@ class TransformerLayer(nn.Module):
         self.ff = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, ff), nn.GELU(), nn.Linear(ff, d))
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, causal=False, memory_kv=None, memory_mask=None, cache=None):
-        """x (W, L, d). With ``cache`` (a dict), x is only the newest position(s) and keys/values of earlier
-        positions are read from, and appended to, the cache."""
+    def forward(self, x, causal=False, memory_kv=None, memory_mask=None):
+        """x (W, L, d); memory_kv: cross-attention keys/values (W, H, M, d/H) of the encoded latents."""
         y = self.norm1(x)
-        k, v = self.self_attn.keys_values(y)  # (W, H, L, d/H)
-        if cache is not None:
-            if "k" in cache:
-                k, v = torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 2)
-            cache["k"], cache["v"] = k, v
-            causal = False  # the newest token may look at everything before it
-        x = x + self.drop(self.self_attn(y, k, v, causal=causal))
+        x = x + self.drop(self.self_attn(y, *self.self_attn.keys_values(y), causal=causal))
         if self.cross_attn is not None:
             x = x + self.drop(self.cross_attn(self.norm2(x), *memory_kv, mask=memory_mask))
         return x + self.drop(self.ff(x))
+
+    def decode_step(self, x, cache, n, memory_kv, memory_mask):
+        """Greedy step n for R x P sentences at once: x (R, P, d) is each sentence's newest token.
+
+        Self-attention has a single query per sentence and reads the keys/values of tokens 0..n from
+        ``cache`` (preallocated (R, P, H, N, d/H) buffers, written at n); with one query, a broadcast product
+        beats both a fused attention kernel and thousands of tiny matmuls. All P sentences of row r share its memory, so cross-attention is one
+        attention with P queries per row.
+        """
+        attn, H = self.self_attn, self.self_attn.heads
+        y = self.norm1(x)
+        q = attn.q(y).unflatten(-1, (H, -1)).unsqueeze(-2)  # (R, P, H, 1, d/H)
+        k, v = attn.kv(y).unflatten(-1, (2, H, -1)).unbind(-3)  # 2 x (R, P, H, d/H)
+        cache["k"][:, :, :, n], cache["v"][:, :, :, n] = k, v
+        keys, values = cache["k"][:, :, :, :n + 1], cache["v"][:, :, :, :n + 1]  # (R, P, H, n+1, d/H)
+        weights = ((q * keys).sum(-1, keepdim=True) / math.sqrt(q.shape[-1])).softmax(-2)  # (R, P, H, n+1, 1)
+        x = x + attn.out((weights * values).sum(-2).flatten(-2))  # (R, P, d)
+        q = self.cross_attn.q(self.norm2(x)).unflatten(-1, (H, -1)).transpose(1, 2)  # (R, H, P, d/H)
+        y = F.scaled_dot_product_attention(q, *memory_kv, attn_mask=memory_mask)  # (R, H, P, d/H)
+        x = x + self.cross_attn.out(y.transpose(1, 2).flatten(-2))  # (R, P, d)
+        return x + self.ff(x)
 
 
 class Translator(nn.Module):
@@ -511,38 +525,42 @@ class Translator(nn.Module):
         return total / len(tokens)
 
     @torch.no_grad()
-    def greedy(self, feats, lengths, max_tokens, rows=None):
-        """Batched greedy decoding with a key/value cache.
+    def greedy(self, feats, lengths, max_tokens):
+        """Batched greedy decoding with a key/value cache; stops as soon as every sentence has ended.
 
-        feats (R, M, F) are encoded once; sentence w translates the first lengths[w] latents of row
-        rows[w] (default: one sentence per row), so all prefixes of a plan share one encoder pass. Sentences
-        that have emitted EOS leave the batch, and decoding stops as soon as every sentence has ended.
-        Returns (W, n) word ids after BOS, n <= max_tokens - 1, PAD after each sentence's EOS.
+        feats (R, M, F) are encoded once. lengths (R,): one sentence per row, translating its first
+        lengths[r] latents; or (R, P): P sentences per row, e.g. all prefixes of a plan, which then share one
+        encoder pass and one set of cross-attention keys/values.
+        Returns word ids after BOS, (R, n) or (R, P, n), n <= max_tokens - 1, PAD after each EOS.
         """
-        memory = self.encode(feats)  # (R, M, d)
-        rows = torch.arange(len(feats), device=feats.device) if rows is None else rows
-        memory_kv = [(k[rows], v[rows]) for k, v in self.memory_kv(memory)]  # (W, H, M, d/H) each
-        mask = self.memory_mask(lengths, feats.shape[1])  # (W, 1, 1, M)
-        W = len(rows)
-        out = torch.full((W, max_tokens - 1), PAD, dtype=torch.long, device=feats.device)
-        alive = torch.arange(W, device=feats.device)  # sentences still being written
-        tokens = torch.full((W, 1), BOS, dtype=torch.long, device=feats.device)
-        caches = [{} for _ in self.decoder]
+        R, M, _ = feats.shape
+        grid = lengths.view(R, -1)  # (R, P)
+        memory_kv = self.memory_kv(self.encode(feats))  # per layer 2 x (R, H, M, d/H)
+        mask = (torch.arange(M, device=feats.device) < grid.unsqueeze(-1)).unsqueeze(1)  # (R, 1, P, M)
+        tokens = torch.full(grid.shape, BOS, dtype=torch.long, device=feats.device)  # (R, P)
+        done = torch.zeros(grid.shape, dtype=torch.bool, device=feats.device)
+        H, d = self.decoder[0].self_attn.heads, self.embed_token.embedding_dim
+        buffer = (*grid.shape, H, max_tokens - 1, d // H)  # (R, P, H, N, d/H)
+        caches = [{"k": feats.new_empty(buffer), "v": feats.new_empty(buffer)} for _ in self.decoder]
+        out = torch.full((*grid.shape, max_tokens - 1), PAD, dtype=torch.long, device=feats.device)
+        rows = torch.arange(R, device=feats.device)  # rows still being decoded
         for n in range(max_tokens - 1):
-            x = self.embed_token(tokens) + self.token_pos[n]  # (w, 1, d): only the newest token
+            x = self.embed_token(tokens) + self.token_pos[n]  # (r, P, d)
             for layer, kv, cache in zip(self.decoder, memory_kv, caches):
-                x = layer(x, memory_kv=kv, memory_mask=mask, cache=cache)
-            tokens = self.head(self.dec_norm(x[:, -1])).argmax(-1, keepdim=True)  # (w, 1)
-            out[alive, n] = tokens[:, 0]
-            going = tokens[:, 0] != EOS  # (w,)
-            if not bool(going.all()):
-                if not bool(going.any()):
-                    break
-                alive, tokens, mask = alive[going], tokens[going], mask[going]
+                x = layer.decode_step(x, cache, n, kv, mask)
+            tokens = self.head(self.dec_norm(x)).argmax(-1).masked_fill(done, PAD)  # (r, P)
+            out[rows, :, n] = tokens
+            done = done | (tokens == EOS)
+            going = ~done.all(1)  # (r,) rows with a sentence still being written
+            if not bool(going.any()):
+                break
+            if int(going.sum()) < 0.75 * len(rows):  # drop finished rows, now and then: copying costs too
+                rows, tokens, done, mask = rows[going], tokens[going], done[going], mask[going]
                 memory_kv = [(k[going], v[going]) for k, v in memory_kv]
                 for cache in caches:
                     cache["k"], cache["v"] = cache["k"][going], cache["v"][going]
-        return out[:, :n + 1]
+        out = out[..., :n + 1]  # (R, P, n)
+        return out.squeeze(1) if lengths.dim() == 1 else out
 
 
 # --- The world model: encoder, RSSM, decoder, reward and continue heads, translator ----------------------
@@ -799,9 +817,9 @@ def first_hit_reward(hit):
 def translation_reward(wm, feats, goal_ids):
     """All B x H prefixes s_hat_{0:t+1}, t = 1..H, translated in one batched greedy call (Alg. 2 lines 5-13)."""
     B, L, _ = feats.shape
-    lengths = torch.arange(2, L + 1, device=feats.device).repeat(B)  # (B*H,)
-    rows = torch.arange(B, device=feats.device).repeat_interleave(L - 1)  # (B*H,)
-    hit = entails(wm.translator.greedy(feats, lengths, wm.cfg.max_tokens, rows), goal_ids).view(B, L - 1)
+    lengths = torch.arange(2, L + 1, device=feats.device).expand(B, L - 1)  # (B, H): prefix lengths 2..H+1
+    ids = wm.translator.greedy(feats, lengths, wm.cfg.max_tokens)  # (B, H, n)
+    hit = entails(ids.flatten(0, 1), goal_ids).view(B, L - 1)  # (B, H)
     hit = F.pad(hit, (1, 0))  # (B, H+1): s_hat_0 alone is the start state, never rewarded
     return first_hit_reward(hit)
 
@@ -835,14 +853,14 @@ def posterior_features(wm, flat, chunk=650):
     return torch.cat(out)  # (N, F)
 
 
-def train_extrinsic_reward(wm, flat, goal_obj, cfg, rng, updates=1000, batch=1024):
+def train_extrinsic_reward(wm, flat, goal_obj, cfg, rng, updates=2000, batch=1024):
     """The paper's 'extrinsic' baseline: label the exploration data with the true goal test and train a
     reward head on the frozen latents. The reward of arriving in s_t is whether s_t satisfies the goal."""
     feats = posterior_features(wm, flat)  # (N, F)
     labels = torch.as_tensor(envs.babyai_goal_reached(flat["narrator_state"], *goal_obj), dtype=torch.float32,
                              device=cfg.device)  # (N,)
     head = TwoHotHead(feats.shape[1], cfg.hidden).to(cfg.device)
-    opt = torch.optim.Adam(head.parameters(), lr=3e-4)
+    opt = torch.optim.Adam(head.parameters(), lr=1e-3)
     for _ in range(updates):
         idx = torch.as_tensor(rng.integers(0, len(feats), batch), device=cfg.device)
         loss = head.loss(feats[idx], labels[idx]).mean()

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -20,7 +21,9 @@ from narrators import BABYAI_VOCAB, BOS, EOS, PAD, narrate_babyai
 TINY = ["--explore-steps", "400", "--updates", "4", "--log-every", "2", "--eval-windows", "16",
         "--deter", "32", "--stoch", "4", "--classes", "4", "--hidden", "32", "--d-model", "32",
         "--heads", "2", "--enc-layers", "1", "--dec-layers", "1", "--ff", "32", "--batch", "4",
-        "--seq-len", "16"]
+        "--seq-len", "16", "--max-tokens", "24"]
+TINY_POLICY = ["--policy-updates", "2", "--eval-every", "1", "--eval-episodes", "2", "--imag-batch", "4",
+               "--horizon", "6", "--plan-len", "4"]
 
 
 def tiny_config(*extra):
@@ -197,11 +200,11 @@ class ScriptedHead(torch.nn.Module):
         super().__init__()
         self.vocab, self.sizes = vocab, []
 
-    def forward(self, x):
+    def forward(self, x):  # x (R, P, d)
         self.sizes.append(x.shape[0])
-        logits = torch.zeros(x.shape[0], self.vocab)
-        logits[:, 3] = 1.0
-        logits[0, EOS] = 2.0
+        logits = torch.zeros(*x.shape[:-1], self.vocab)
+        logits[..., 3] = 1.0
+        logits[0, :, EOS] = 2.0
         return logits
 
 
@@ -210,7 +213,7 @@ def test_greedy_decoding_stops_when_every_sentence_has_ended():
     translator = S.Translator(feat=10, vocab=12, cfg=cfg).eval()
     translator.head = ScriptedHead(12)
     out = translator.greedy(torch.randn(3, 5, 10), torch.tensor([5, 2, 1]), max_tokens=50)
-    assert translator.head.sizes == [3, 2, 1]  # 3 steps, not 49; ended sentences left the batch
+    assert translator.head.sizes == [3, 2, 1]  # 3 steps, not 49; finished sentences left the batch
     assert out.tolist() == [[EOS, PAD, PAD], [3, EOS, PAD], [3, 3, EOS]]
 
 
@@ -218,12 +221,14 @@ def test_prefix_decoding_equals_decoding_each_prefix_alone():
     torch.manual_seed(0)
     translator = S.Translator(feat=10, vocab=12, cfg=tiny_config()).eval()
     plans = torch.randn(2, 6, 10)
-    rows, lengths = torch.tensor([0, 0, 1, 1]), torch.tensor([2, 6, 3, 5])
-    together = translator.greedy(plans, lengths, max_tokens=10, rows=rows)
-    for w in range(4):
-        alone = translator.greedy(plans[rows[w]:rows[w] + 1, :lengths[w]], lengths[w:w + 1], max_tokens=10)
-        assert together[w, :alone.shape[1]].tolist() == alone[0].tolist()
-        assert (together[w, alone.shape[1]:] == PAD).all()
+    lengths = torch.tensor([[2, 6, 1], [3, 5, 6]])  # (R, P): P prefixes of each plan
+    together = translator.greedy(plans, lengths, max_tokens=10)  # (R, P, n)
+    for r in range(2):
+        for p in range(3):
+            n = int(lengths[r, p])
+            alone = translator.greedy(plans[r:r + 1, :n], lengths[r, p:p + 1], max_tokens=10)[0]
+            assert together[r, p, :len(alone)].tolist() == alone.tolist()
+            assert (together[r, p, len(alone):] == PAD).all()
 
 
 def test_kv_cache_decoding_matches_full_recompute():
@@ -287,6 +292,19 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
     assert [json.loads(line)["update"] for line in lines] == [2, 4]
     again = run_cli(*TINY, "--run-dir", run_dir, cwd=tmp_path)
     assert again.returncode == 0 and "reusing the world model" in again.stdout
+    goal = run_cli(*TINY, *TINY_POLICY, "--goal", "go to the blue ball", "--run-dir", run_dir, cwd=tmp_path)
+    assert goal.returncode == 0, goal.stderr
+    assert "reusing the world model" in goal.stdout and "said before acting" in goal.stdout
+    assert goal.stdout.strip().splitlines()[-1].startswith("real success ")
+    policy_dir = os.path.join(run_dir, "policy-go_to_the_blue_ball-translation")
+    for name in ("policy.pt", "policy_metrics.jsonl", "success.png", "report.json"):
+        assert os.path.exists(os.path.join(policy_dir, name))
+    rows = [json.loads(line) for line in open(os.path.join(policy_dir, "policy_metrics.jsonl"))]
+    assert [r["update"] for r in rows] == [1, 2] and all("real_success" in r for r in rows)
+    explicit = run_cli(*TINY_POLICY, "--goal", "go to the red key", "--reward", "naive",
+                       "--world-model", os.path.join(run_dir, "world_model.pt"), cwd=tmp_path)
+    assert explicit.returncode == 0, explicit.stderr
+    assert os.path.exists(os.path.join(run_dir, "policy-go_to_the_red_key-naive", "report.json"))
     before = sorted(os.listdir(run_dir))
     other = run_cli(*TINY, "--deter", "48", "--run-dir", run_dir, cwd=tmp_path)
     assert other.returncode == 2 and "--deter 32" in other.stderr and "Traceback" not in other.stderr
@@ -307,3 +325,112 @@ def test_prefix_encoding_equals_encoding_the_prefix_alone():
     plan = torch.randn(1, 8, 10)
     whole, prefix = translator.encode(plan), translator.encode(plan[:, :3])
     assert torch.allclose(whole[:, :3], prefix, atol=1e-5)
+
+
+# --- language goal -> reward (Section 5.1, Algorithm 2) ---------------------------------------------------
+
+GOAL = "go to the blue ball"
+GOAL_IDS = torch.tensor(BABYAI_VOCAB.encode(GOAL)[1:-1])
+
+
+def test_entailment_is_a_substring_test_on_words():
+    ids = [BABYAI_VOCAB.encode(s)[1:] for s in ("i will move around and go to the blue ball",
+                                                 "i will move around and go to the blue box",
+                                                 "i will stay still")]
+    padded = torch.full((3, max(map(len, ids))), PAD)
+    for i, seq in enumerate(ids):
+        padded[i, :len(seq)] = torch.tensor(seq)
+    assert S.entails(padded, GOAL_IDS).tolist() == [True, False, False]
+    assert S.entails(padded[:, :3], GOAL_IDS).tolist() == [False, False, False]
+
+
+def test_first_hit_reward_and_continues():
+    hit = torch.tensor([[0, 0, 1, 1, 0], [0, 0, 0, 0, 0], [0, 1, 0, 1, 1]], dtype=torch.bool)
+    reward, cont = S.first_hit_reward(hit)
+    assert reward.tolist() == [[0, 0, 1, 0, 0], [0, 0, 0, 0, 0], [0, 1, 0, 0, 0]]
+    assert cont.tolist() == [[1, 1, 0, 0, 0], [1, 1, 1, 1, 1], [1, 0, 0, 0, 0]]
+
+
+class StubTranslator:
+    """Says the goal phrase for a prefix of row b once it holds at least reach[b] latents."""
+
+    def __init__(self, reach):
+        self.reach, self.calls = reach, []
+
+    def greedy(self, feats, lengths, max_tokens):
+        self.calls.append(tuple(lengths.shape))
+        grid = lengths.view(len(feats), -1)  # (R, P)
+        yes = BABYAI_VOCAB.encode("i will move around and " + GOAL)[1:]
+        no = BABYAI_VOCAB.encode("i will move around")[1:]
+        out = torch.full((*grid.shape, len(yes)), PAD)
+        for r in range(grid.shape[0]):
+            for p in range(grid.shape[1]):
+                seq = yes if grid[r, p] >= self.reach[r] else no
+                out[r, p, :len(seq)] = torch.tensor(seq)
+        return out.squeeze(1) if lengths.dim() == 1 else out
+
+
+def stub_model(reach):
+    return types.SimpleNamespace(translator=StubTranslator(reach), cfg=types.SimpleNamespace(max_tokens=20))
+
+
+def test_translation_reward_on_a_stub_translator():
+    wm = stub_model(reach=[3, 99, 1])  # row 0: prefix s_0..s_2 (3 latents) first says the goal
+    reward, cont = S.translation_reward(wm, torch.zeros(3, 5, 4), GOAL_IDS)  # B=3, H=4
+    assert wm.translator.calls == [(3, 4)]  # every prefix s_{0:t+1}, t = 1..H, in one call
+    assert reward.tolist() == [[0, 0, 1, 0, 0], [0, 0, 0, 0, 0], [0, 1, 0, 0, 0]]
+    assert cont.tolist() == [[1, 1, 0, 0, 0], [1, 1, 1, 1, 1], [1, 0, 0, 0, 0]]
+
+
+def test_naive_reward_on_a_stub_translator():
+    wm = stub_model(reach=[3, 99, 5])
+    reward, cont = S.naive_reward(wm, torch.zeros(3, 5, 4), GOAL_IDS)
+    assert wm.translator.calls == [(3,)]
+    assert reward.tolist() == [[0, 0, 0, 0, 1], [0, 0, 0, 0, 0], [0, 0, 0, 0, 1]]
+    assert (cont == 1).all()
+
+
+def test_extrinsic_reward_head_learns_the_true_goal_test():
+    torch.manual_seed(0)
+    env = envs.make_env("babyai")
+    cfg = tiny_config()
+    wm = S.make_world_model(env, cfg).eval()
+    replay = S.Replay()
+    for ep in S.explore(env, 300, np.random.default_rng(0)):
+        replay.add_episode(ep)
+    obs, info = env.reset()  # a scripted visit to the purple box, so the goal holds on some steps
+    ep = {"image": [obs["image"]], "direction": [obs["direction"]], "action": [0], "is_first": [True],
+          "narrator_state": [info["narrator_state"]]}
+    for action in [0, 0, 2, 2, 1, 1, 0, 1, 0]:
+        obs, _, _, _, info = env.step(action)
+        for k, v in (("image", obs["image"]), ("direction", obs["direction"]), ("action", action),
+                     ("is_first", False), ("narrator_state", info["narrator_state"])):
+            ep[k].append(v)
+    for _ in range(20):
+        replay.add_episode({k: np.asarray(v) for k, v in ep.items()})
+    torch.manual_seed(1)
+    head, rate = S.train_extrinsic_reward(wm, replay.flat, ("purple", "box"), cfg, np.random.default_rng(0),
+                                          updates=1500, batch=256)
+    labels = envs.babyai_goal_reached(replay.flat["narrator_state"], "purple", "box")
+    assert rate == pytest.approx(labels.mean())
+    torch.manual_seed(1)  # the same posterior samples as in training: an untrained model's z is noise
+    predicted = head.predict(S.posterior_features(wm, replay.flat))
+    assert predicted[labels].mean() > 0.5 > predicted[~labels].mean()
+
+
+def test_return_scale_statistics_move():
+    scale = S.ReturnScale()
+    for _ in range(1000):  # EMA rate 0.01: after 1000 updates the start value 0 has faded to 4e-5
+        s = scale.update(torch.linspace(0, 10, 100))
+    assert scale.low == pytest.approx(0.5, abs=0.05) and scale.high == pytest.approx(9.5, abs=0.1)
+    assert s == pytest.approx(9.0, abs=0.15)
+    assert S.ReturnScale().update(torch.zeros(10)) == 1.0  # never divides by less than 1
+
+
+@pytest.mark.parametrize("goal", ["go to the blue dragon", "fetch the blue ball", "go to the grey ball"])
+def test_goal_the_narrator_cannot_say_is_refused_at_once(tmp_path, goal):
+    result = run_cli("--goal", goal, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "go to the blue ball" in result.stderr  # it lists the goals this layout offers
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not os.path.exists(tmp_path / "run")
