@@ -10,7 +10,7 @@ Measures, on this machine:
 
 Writes benchmark/results/world_model.json and .md. Run from the repository root:
     python benchmark/world_model.py            # about 12 minutes on 2 CPU cores
-    python benchmark/world_model.py --skip-run # only 1 and 3
+    python benchmark/world_model.py --skip-run # only 1 and 3; 2 is kept from the last full run
 """
 
 import argparse
@@ -109,9 +109,12 @@ def main():
     print(results)
     results["authors_config"] = authors_config_update()
     print(results["authors_config"])
+    previous = os.path.join(OUT, "world_model.json")
     if not args.skip_run:
         results["default_run"] = default_run(os.path.join("runs", "benchmark-babyai"))
         print(results["default_run"])
+    elif os.path.exists(previous) and "default_run" in json.load(open(previous)):
+        results["default_run"] = json.load(open(previous))["default_run"]  # kept from the last full run
     json.dump(results, open(os.path.join(OUT, "world_model.json"), "w"), indent=2)
     lines = [f"# World-model phase on BabyAI ({machine})", "",
              f"- env steps/s (uniform random): {results['env_steps_per_s']}",

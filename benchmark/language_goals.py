@@ -1,0 +1,128 @@
+"""Benchmark of research question 4 (paper Section 6.2.2, Figure 4): language goal -> reward -> policy.
+
+On one shared, frozen world model, trains a fresh policy for each of the paper's four goals with each of the
+three reward methods (translation, naive, extrinsic), 500 updates each, with the command a user would run:
+    python somniloquy.py --world-model WM --goal GOAL --reward METHOD
+and collects real success, the first update with 10/10 real successes, plan-translation BLEU-4, wall time.
+Then times one batched greedy decode of the 64 x 31 prefixes of imagined plans.
+
+Writes benchmark/results/language_goals.{json,md,png}. Run from the repository root after
+benchmark/world_model.py (whose run trained the shared world model), about 40 minutes on 2 CPU cores:
+    python benchmark/language_goals.py [--world-model runs/benchmark-babyai/world_model.pt]
+"""
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import envs  # noqa: E402
+import somniloquy as S  # noqa: E402
+
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+GOALS = ["go to the red key", "go to the blue ball", "go to the green ball", "go to the purple box"]
+METHODS = ["translation", "naive", "extrinsic"]
+
+
+def run_policy(wm_path, goal, method):
+    cmd = [sys.executable, "somniloquy.py", "--world-model", wm_path, "--goal", goal, "--reward", method]
+    t = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wall = time.perf_counter() - t
+    out_dir = os.path.join(os.path.dirname(wm_path), f"policy-{goal.replace(' ', '_')}-{method}")
+    report = json.load(open(os.path.join(out_dir, "report.json")))
+    rows = [json.loads(line) for line in open(os.path.join(out_dir, "policy_metrics.jsonl"))]
+    return {"goal": goal, "method": method, "wall_s": round(wall, 1), "real_success": report["real_success"],
+            "first_full_success_update": report["first_full_success_update"],
+            "plan_bleu4": round(report["plan_bleu4"], 3), "plans": report["plans"],
+            "modelled": [r["modelled_success"] for r in rows],
+            "real": [(r["update"], r["real_success"]) for r in rows if "real_success" in r]}
+
+
+def decode_time(wm_path, repeats=5):
+    """One batched greedy decode of all 64 x 31 prefixes, for a fresh (random) policy's plans: the longest
+    sentences a policy run meets."""
+    env = envs.make_env("babyai")
+    wm, _, cfg = S.load_world_model(wm_path, S.parse_config([]), env, adopt=True)
+    wm.eval().requires_grad_(False)
+    torch.manual_seed(0)
+    actor = S.Actor(cfg.deter + cfg.stoch * cfg.classes, wm.actions, cfg.hidden)
+    h, z = S.start_state(wm, env.reset()[0], cfg.imag_batch)
+    feats, _ = S.imagine(wm, actor, h, z, cfg.horizon)
+    lengths = torch.arange(2, cfg.horizon + 2).expand(cfg.imag_batch, cfg.horizon)
+    ids = wm.translator.greedy(feats, lengths, cfg.max_tokens)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        wm.translator.greedy(feats, lengths, cfg.max_tokens)
+        times.append(time.perf_counter() - t)
+    return {"prefixes": int(lengths.numel()), "decode_s_median": round(float(np.median(times)), 3),
+            "tokens_decoded": int(ids.shape[-1])}
+
+
+def plot(results, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(GOALS), figsize=(4 * len(GOALS), 3.2), sharey=True)
+    for ax, goal in zip(axes, GOALS):
+        for r in (r for r in results if r["goal"] == goal):
+            line, = ax.plot(np.arange(1, len(r["modelled"]) + 1), r["modelled"], label=f"{r['method']} (model)")
+            ax.plot(*zip(*[(u, s / 10) for u, s in r["real"]]), "o", ms=3, color=line.get_color(), alpha=0.6)
+        ax.set_title(goal), ax.set_xlabel("policy update"), ax.set_ylim(-0.05, 1.05)
+    axes[0].set_ylabel("success (line: modelled, dots: real)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--world-model", default=os.path.join("runs", "benchmark-babyai", "world_model.pt"))
+    args = parser.parse_args()
+    if not os.path.isfile(args.world_model):
+        parser.error(f"{args.world_model} not found: run benchmark/world_model.py first")
+    os.makedirs(OUT, exist_ok=True)
+    machine = f"{os.cpu_count()} CPU cores, {platform.processor() or platform.machine()}, torch {torch.__version__}"
+    results = []
+    for goal in GOALS:
+        for method in METHODS:
+            results.append(run_policy(args.world_model, goal, method))
+            r = results[-1]
+            print(f"{goal} / {method}: real {r['real_success']}/10, first 10/10 at {r['first_full_success_update']}, "
+                  f"plan BLEU-4 {r['plan_bleu4']}, {r['wall_s']} s", flush=True)
+    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    speed = decode_time(args.world_model)
+    blue = next(r for r in results if r["goal"] == "go to the blue ball" and r["method"] == "translation")
+    summary = {"machine": machine, "world_model": args.world_model, "peak_memory_mb_per_run": round(peak_mb),
+               "decode": speed, "policy_updates_per_s_translation": round(500 / blue["wall_s"], 2),
+               "results": results}
+    json.dump(summary, open(os.path.join(OUT, "language_goals.json"), "w"), indent=2)
+    plot(results, os.path.join(OUT, "language_goals.png"))
+    lines = [f"# Research question 4 on BabyAI GoToLocal, layout 100 ({machine})", "",
+             "Real success after 500 policy updates (10 real episodes, step limit 31), the first update with "
+             "10/10, plan-translation BLEU-4 of the trained policy, and the wall time of the command "
+             "(500 policy updates + evaluations, world model reused).", "",
+             "| goal | reward | real success | first 10/10 at update | plan BLEU-4 | wall time |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        lines.append(f"| {r['goal']} | {r['method']} | {r['real_success']}/10 | {r['first_full_success_update']} "
+                     f"| {r['plan_bleu4']:.2f} | {r['wall_s']:.0f} s |")
+    lines += ["", f"- one batched greedy decode of {speed['prefixes']} prefixes (64 plans x 31, a fresh policy's "
+              f"plans, {speed['tokens_decoded']} decoding steps): {speed['decode_s_median']} s",
+              f"- peak memory of a policy run: {round(peak_mb)} MB", "", "![curves](language_goals.png)"]
+    open(os.path.join(OUT, "language_goals.md"), "w").write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
