@@ -525,12 +525,15 @@ class Translator(nn.Module):
         return total / len(tokens)
 
     @torch.no_grad()
-    def greedy(self, feats, lengths, max_tokens):
+    def greedy(self, feats, lengths, max_tokens, goal=None):
         """Batched greedy decoding with a key/value cache; stops as soon as every sentence has ended.
 
         feats (R, M, F) are encoded once. lengths (R,): one sentence per row, translating its first
         lengths[r] latents; or (R, P): P sentences per row, e.g. all prefixes of a plan, which then share one
         encoder pass and one set of cross-attention keys/values.
+        goal (k,) word ids, for the language reward, which only needs the first prefix of each plan that
+        entails the goal: a sentence that has said the goal ends there, and so do the longer prefixes of its
+        plan (their words are left unfinished: the reward never reads them).
         Returns word ids after BOS, (R, n) or (R, P, n), n <= max_tokens - 1, PAD after each EOS.
         """
         R, M, _ = feats.shape
@@ -551,6 +554,9 @@ class Translator(nn.Module):
             tokens = self.head(self.dec_norm(x)).argmax(-1).masked_fill(done, PAD)  # (r, P)
             out[rows, :, n] = tokens
             done = done | (tokens == EOS)
+            if goal is not None and n + 1 >= len(goal):
+                said = (out[rows, :, n + 1 - len(goal):n + 1] == goal).all(-1)  # (r, P) just said the goal
+                done = done | (torch.cummax(said.long(), 1).values > 0)  # ... and every longer prefix
             going = ~done.all(1)  # (r,) rows with a sentence still being written
             if not bool(going.any()):
                 break
@@ -818,7 +824,7 @@ def translation_reward(wm, feats, goal_ids):
     """All B x H prefixes s_hat_{0:t+1}, t = 1..H, translated in one batched greedy call (Alg. 2 lines 5-13)."""
     B, L, _ = feats.shape
     lengths = torch.arange(2, L + 1, device=feats.device).expand(B, L - 1)  # (B, H): prefix lengths 2..H+1
-    ids = wm.translator.greedy(feats, lengths, wm.cfg.max_tokens)  # (B, H, n)
+    ids = wm.translator.greedy(feats, lengths, wm.cfg.max_tokens, goal=goal_ids)  # (B, H, n)
     hit = entails(ids.flatten(0, 1), goal_ids).view(B, L - 1)  # (B, H)
     hit = F.pad(hit, (1, 0))  # (B, H+1): s_hat_0 alone is the start state, never rewarded
     return first_hit_reward(hit)

@@ -12,6 +12,7 @@ import types
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 import envs
 import narrators
@@ -357,7 +358,7 @@ class StubTranslator:
     def __init__(self, reach):
         self.reach, self.calls = reach, []
 
-    def greedy(self, feats, lengths, max_tokens):
+    def greedy(self, feats, lengths, max_tokens, goal=None):
         self.calls.append(tuple(lengths.shape))
         grid = lengths.view(len(feats), -1)  # (R, P)
         yes = BABYAI_VOCAB.encode("i will move around and " + GOAL)[1:]
@@ -434,3 +435,22 @@ def test_goal_the_narrator_cannot_say_is_refused_at_once(tmp_path, goal):
     assert "go to the blue ball" in result.stderr  # it lists the goals this layout offers
     assert len(result.stderr.strip().splitlines()) == 1
     assert not os.path.exists(tmp_path / "run")
+
+
+def test_reward_decoding_with_a_goal_gives_the_same_first_hits():
+    torch.manual_seed(0)
+    env = envs.make_env("babyai")
+    cfg = tiny_config()
+    wm = S.make_world_model(env, cfg).eval()
+    feats = torch.randn(8, 7, wm.translator.embed_latent.in_features)
+    lengths = torch.arange(2, 8).expand(8, 6)
+    full = wm.translator.greedy(feats, lengths, cfg.max_tokens)  # (8, 6, n)
+    vocab_goal = full[0, 3, 2:4]  # whatever two words the untrained translator says: a stand-in goal
+    hits_full = S.entails(full.flatten(0, 1), vocab_goal).view(8, 6)
+    short = wm.translator.greedy(feats, lengths, cfg.max_tokens, goal=vocab_goal)
+    hits_short = S.entails(short.flatten(0, 1), vocab_goal).view(8, 6)
+    first = lambda hits: S.first_hit_reward(F.pad(hits, (1, 0)))
+    assert hits_full.any()
+    for a, b in zip(first(hits_full), first(hits_short)):
+        assert torch.equal(a, b)
+    assert short.shape[-1] <= full.shape[-1]
