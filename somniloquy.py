@@ -1014,20 +1014,20 @@ def evaluate_policy(env, wm, actor, goal_obj, horizon, episodes):
 
 
 @torch.no_grad()
-def evaluate_plans(env, wm, actor, narrate, cfg: Config, goal_obj=None, episodes=1):
+def evaluate_plans(env, wm, actor, narrate, cfg: Config, episodes=1):
     """Plan translation vs plan execution (supplementary Algorithm 1, research question 1).
 
     From the posterior of the current real state, imagine ``plan_len`` steps with the greedy actor and
     translate the plan (what the agent says before acting); execute the same actions open-loop in the real
     env and narrate the real states; score sentence BLEU-4; start the next plan from the new real state;
-    repeat until the episode ends (step limit ``horizon``, or the goal reached). A plan cut short by the
+    repeat until the env ends the episode (BabyAI: its 64-step time limit). A plan cut short by the
     episode's end is scored on the translation of its executed prefix.
     """
     plans, f = [], PosteriorFilter(wm)
     for _ in range(episodes):
         obs, info = env.reset()
         f.reset(obs)
-        steps, done = 0, False
+        done = False
         while not done:
             feats, actions = imagine(wm, actor, f.h, f.z, cfg.plan_len, greedy=True)  # (1, P+1, F), (1, P)
             said = wm.vocab.decode(wm.translator.greedy(feats, torch.tensor([feats.shape[1]]), cfg.max_tokens)[0])
@@ -1036,9 +1036,7 @@ def evaluate_plans(env, wm, actor, narrate, cfg: Config, goal_obj=None, episodes
                 obs, _, terminated, truncated, info = env.step(action)
                 f.step(obs, action)
                 states.append(info["narrator_state"])
-                steps += 1
-                done = terminated or truncated or steps >= cfg.horizon or (
-                    goal_obj is not None and bool(envs.babyai_goal_reached(info["narrator_state"], *goal_obj)))
+                done = terminated or truncated
                 if done:
                     break
             n = len(states)
@@ -1199,7 +1197,7 @@ def policy_phase(wm, cfg: Config, env, narrate, goal_obj, wm_path, rng):
         log.write(json.dumps(row) + "\n")
     log.close()
     plot_success(history, cfg, os.path.join(out_dir, "success.png"))
-    plans = evaluate_plans(env, wm, ac.actor, narrate, cfg, goal_obj)
+    plans = evaluate_plans(env, wm, ac.actor, narrate, cfg)
     real = history[-1]["real_success"]
     report = {"goal": cfg.goal, "reward": cfg.reward, "real_success": real, "episodes": cfg.eval_episodes,
               "first_full_success_update": next((r["update"] for r in history
