@@ -691,6 +691,22 @@ def world_model_loss(wm: WorldModel, batch, windows, tokens):
     return loss, {"loss/pred": pred, "loss/dyn": dyn, "loss/rep": rep, "loss/trans": trans}
 
 
+def train_step(wm, opt, replay, narrate, cfg: Config, rng, loss_fn=world_model_loss):
+    """One world-model + translator update on a replayed batch."""
+    chunk = replay.sample(cfg.batch, cfg.seq_len, rng)  # line 10
+    windows = cut_windows(chunk["is_first"], cfg.window, rng)  # line 14
+    if len(windows) > cfg.trans_windows:  # a random subset: the translator's cost grows with W
+        windows = windows[rng.choice(len(windows), cfg.trans_windows, replace=False)]
+    tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
+                                             cfg.max_tokens), device=cfg.device)  # line 15
+    loss, metrics = loss_fn(wm, to_torch(chunk, cfg.device), windows, tokens)  # lines 11-19
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
+    opt.step()  # line 20
+    return metrics, grad_norm
+
+
 def train_world_model(wm, replay, narrate, cfg: Config, rng, log_path=None):
     """Algorithm 1, lines 9-21, on a fixed replay (the reward-free exploration phase of Section 6.1.2)."""
     opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
@@ -699,17 +715,7 @@ def train_world_model(wm, replay, narrate, cfg: Config, rng, log_path=None):
     start = time.time()
     bar = tqdm(range(1, cfg.updates + 1), desc="world model", unit="upd", dynamic_ncols=True)
     for update in bar:
-        chunk = replay.sample(cfg.batch, cfg.seq_len, rng)  # line 10
-        windows = cut_windows(chunk["is_first"], cfg.window, rng)  # line 14
-        if len(windows) > cfg.trans_windows:  # a random subset: the translator's cost grows with W
-            windows = windows[rng.choice(len(windows), cfg.trans_windows, replace=False)]
-        tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
-                                                 cfg.max_tokens), device=cfg.device)  # line 15
-        loss, metrics = loss_fn(wm, to_torch(chunk, cfg.device), windows, tokens)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
-        opt.step()
+        metrics, grad_norm = train_step(wm, opt, replay, narrate, cfg, rng, loss_fn)
         if update % cfg.log_every == 0 or update == cfg.updates:
             row = {"update": update, **{k: round(float(v.detach()), 4) for k, v in metrics.items()},
                    "grad_norm": round(float(grad_norm), 2), "time_s": round(time.time() - start, 1)}

@@ -68,23 +68,17 @@ def authors_config_update(repeats=10):
                                  "direction": gym.spaces.Discrete(4)})
     wm = S.WorldModel(obs_space, 3, narrators.BABYAI_VOCAB, cfg)
     opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
-    # real BabyAI actions, resets and narrations; a random 10x10 symbolic image (content does not change cost)
+    # real BabyAI actions, resets and narrations, each observation replaced by a random 10x10 symbolic grid
+    # (the content does not change the cost); the step timed is the one training runs
     rng = np.random.default_rng(0)
     replay = S.Replay()
     for ep in S.explore(envs.make_env("babyai"), 5000, rng, desc="data"):
+        ep["image"] = np.stack([rng.integers(0, n, (len(ep["image"]), 10, 10), dtype=np.uint8)
+                                for n in S.GRID_CHANNELS], -1)
         replay.add_episode(ep)
 
     def update():
-        chunk = replay.sample(16, 64, rng)
-        chunk["image"] = np.stack([rng.integers(0, n, (16, 64, 10, 10)) for n in S.GRID_CHANNELS], -1)
-        windows = S.cut_windows(chunk["is_first"], cfg.window, rng)
-        tokens = torch.as_tensor(S.narrate_windows(narrators.narrate_babyai, wm.vocab, chunk["narrator_state"],
-                                                   windows, cfg.max_tokens))
-        loss, _ = S.world_model_loss(wm, S.to_torch(chunk, "cpu"), windows, tokens)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
-        opt.step()
+        S.train_step(wm, opt, replay, narrators.narrate_babyai, cfg, rng)
 
     for _ in range(3):
         update()
