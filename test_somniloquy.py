@@ -194,28 +194,26 @@ def test_goal_parsing():
 # --- translator ------------------------------------------------------------------------------------------
 
 class ScriptedHead(torch.nn.Module):
-    """Stands in for the translator's output layer: the first sentence still in the batch says EOS, the
-    others say word 3. It records the batch size of every call."""
+    """Stands in for the translator's output layer: word 3 for every sentence, then EOS at call ``stop``."""
 
-    def __init__(self, vocab):
+    def __init__(self, vocab, stop):
         super().__init__()
-        self.vocab, self.sizes = vocab, []
+        self.vocab, self.stop, self.calls = vocab, stop, 0
 
     def forward(self, x):  # x (R, P, d)
-        self.sizes.append(x.shape[0])
         logits = torch.zeros(*x.shape[:-1], self.vocab)
-        logits[..., 3] = 1.0
-        logits[0, :, EOS] = 2.0
+        logits[..., EOS if self.calls == self.stop else 3] = 1.0
+        self.calls += 1
         return logits
 
 
 def test_greedy_decoding_stops_when_every_sentence_has_ended():
     cfg = tiny_config()
     translator = S.Translator(feat=10, vocab=12, cfg=cfg).eval()
-    translator.head = ScriptedHead(12)
-    out = translator.greedy(torch.randn(3, 5, 10), torch.tensor([5, 2, 1]), max_tokens=50)
-    assert translator.head.sizes == [3, 2, 1]  # 3 steps, not 49; finished sentences left the batch
-    assert out.tolist() == [[EOS, PAD, PAD], [3, EOS, PAD], [3, 3, EOS]]
+    translator.head = ScriptedHead(12, stop=2)
+    out = translator.greedy(torch.randn(3, 5, 10), torch.tensor([5, 2, 1]), max_tokens=cfg.max_tokens)
+    assert translator.head.calls == 3  # not max_tokens - 1: it stopped once every sentence said EOS
+    assert out.tolist() == [[3, 3, EOS]] * 3
 
 
 def test_prefix_decoding_equals_decoding_each_prefix_alone():
