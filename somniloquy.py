@@ -112,7 +112,6 @@ class Config:
     plan_len: int = flag(15, "imagined steps of a plan in the plan-translation evaluation")
     # logging
     log_every: int = flag(50, "updates between metric lines")
-    compile: bool = flag(False, "torch.compile the world-model loss (pays off only on long runs)")
 
 
 # What a saved world model was trained with; a checkpoint that differs in any of these is not reused.
@@ -691,7 +690,7 @@ def world_model_loss(wm: WorldModel, batch, windows, tokens):
     return loss, {"loss/pred": pred, "loss/dyn": dyn, "loss/rep": rep, "loss/trans": trans}
 
 
-def train_step(wm, opt, replay, narrate, cfg: Config, rng, loss_fn=world_model_loss):
+def train_step(wm, opt, replay, narrate, cfg: Config, rng):
     """One world-model + translator update on a replayed batch."""
     chunk = replay.sample(cfg.batch, cfg.seq_len, rng)  # line 10
     windows = cut_windows(chunk["is_first"], cfg.window, rng)  # line 14
@@ -699,7 +698,7 @@ def train_step(wm, opt, replay, narrate, cfg: Config, rng, loss_fn=world_model_l
         windows = windows[rng.choice(len(windows), cfg.trans_windows, replace=False)]
     tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
                                              cfg.max_tokens), device=cfg.device)  # line 15
-    loss, metrics = loss_fn(wm, to_torch(chunk, cfg.device), windows, tokens)  # lines 11-19
+    loss, metrics = world_model_loss(wm, to_torch(chunk, cfg.device), windows, tokens)  # lines 11-19
     opt.zero_grad(set_to_none=True)
     loss.backward()
     grad_norm = nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
@@ -710,12 +709,11 @@ def train_step(wm, opt, replay, narrate, cfg: Config, rng, loss_fn=world_model_l
 def train_world_model(wm, replay, narrate, cfg: Config, rng, log_path=None):
     """Algorithm 1, lines 9-21, on a fixed replay (the reward-free exploration phase of Section 6.1.2)."""
     opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
-    loss_fn = torch.compile(world_model_loss) if cfg.compile else world_model_loss
     history, log = [], open(log_path, "w") if log_path else None
     start = time.time()
     bar = tqdm(range(1, cfg.updates + 1), desc="world model", unit="upd", dynamic_ncols=True)
     for update in bar:
-        metrics, grad_norm = train_step(wm, opt, replay, narrate, cfg, rng, loss_fn)
+        metrics, grad_norm = train_step(wm, opt, replay, narrate, cfg, rng)
         if update % cfg.log_every == 0 or update == cfg.updates:
             row = {"update": update, **{k: round(float(v.detach()), 4) for k, v in metrics.items()},
                    "grad_norm": round(float(grad_norm), 2), "time_s": round(time.time() - start, 1)}
