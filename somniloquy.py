@@ -4,25 +4,30 @@ Paper: "Translating Latent State World Model Representations into Natural Langua
 A transformer *translator* reads a sequence of RSSM latent states s_hat_{0:M} and writes the sentence a
 rule-based narrator would say about the true states behind them (Section 4, Algorithm 1). It is trained in
 the same update as the world model, and its loss may shape the latents (option (a), the default) or not
-(option (b), ``--detach-translator``).
+(option (b), ``--detach-translator``). The same translator turns a language goal into a reward: a latent
+state is rewarded when the translation of the plan up to it first contains the goal (Section 5), so a
+policy can be trained inside the frozen world model with no reward from the environment (Algorithm 2).
 
 Run:
-    python somniloquy.py --env babyai            # 50K random steps -> world model + translator -> report
+    python somniloquy.py --env babyai                               # 50K random steps -> world model
+    python somniloquy.py --env babyai --goal "go to the blue ball"  # ... then a policy for the goal
 
 Shape letters used in comments:
     B batch of sequences    T time steps of a replayed chunk   S stochastic groups   K classes per group
     D deter (size of h)     F feat = D + S*K                   E encoder embedding   A actions
     W translation windows   M latent steps of a window         N tokens of a sentence   V vocabulary
-    d translator width
+    d translator width      H imagination horizon (attention heads, inside attention)
+    R, P decoding grid: P sentences (e.g. the prefixes of a plan) for each of R latent sequences
 
 Contents (top to bottom, leaves before what uses them):
     1. Config (every field is a command-line flag; its help text is the field's comment)
     2. Math helpers: symlog, two-hot, lambda-return, sinusoidal positions
-    3. Networks: MLP, grid encoder/decoder, LayerNorm GRU, RSSM, heads, translator (Section 4)
+    3. Networks: MLP, grid encoder/decoder, LayerNorm GRU, RSSM, heads, actor, translator (Section 4)
     4. Replay buffer and translation windows (Algorithm 1, lines 7, 10, 14)
     5. World-model + translator training (Algorithm 1, lines 9-20)
-    6. Evaluation of translations on held-out windows (posterior and imagined latents)
-    7. main(): exploration -> training -> checkpoint -> report
+    6. Language goal -> reward, and the actor-critic trained in imagination (Section 5, Algorithm 2)
+    7. Evaluators: held-out windows, real-env success, plan translation vs execution (suppl. Algorithm 1)
+    8. Exploration, checkpoints, the two phases, main()
 """
 
 import argparse
@@ -745,7 +750,7 @@ def plot_losses(history, path):
 
 
 # =========================================================================================================
-# 6. From language goals to reward, and a policy learnt inside the frozen world model (Section 5, Alg. 2)
+# 6. Language goal -> reward, and a policy learnt inside the frozen world model (Section 5, Algorithm 2)
 # =========================================================================================================
 
 class PosteriorFilter:
@@ -945,7 +950,7 @@ class ActorCritic(nn.Module):
 
 
 # =========================================================================================================
-# 7. Evaluation: translations of held-out windows vs the narration of what truly happened
+# 7. Evaluators: translations vs the narration of what truly happened; real-environment success
 # =========================================================================================================
 
 def sentence_bleu4(hypothesis, reference):
@@ -1053,7 +1058,7 @@ def evaluate_plans(env, wm, actor, narrate, cfg: Config, episodes=1):
 
 
 # =========================================================================================================
-# 8. Exploration, checkpoints, main()
+# 8. Exploration, checkpoints, the two phases of Section 6.1.2, main()
 # =========================================================================================================
 
 def explore(env, steps, rng, desc="explore"):
