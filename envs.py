@@ -80,7 +80,134 @@ def front_object(state_row) -> tuple[str, str] | None:
     return (IDX_TO_COLOR[int(state_row[4])], name) if name in GOAL_TYPES else None
 
 
+# ---------------------------------------------------------------------------------------------------------
+# The stochastic MiniGrid teleporter of the paper's supplementary (research questions 2 and 3)
+# ---------------------------------------------------------------------------------------------------------
+
+TELEPORT_LAYOUT = (  # '#' wall, B G P Q teleporters, A start (facing east), * goal; x to the right, y down
+    "##########",
+    "#.......*#",
+    "#..###.#.#",
+    "####...#.#",
+    "#.G#...#.#",
+    "#..#####.#",
+    "####P..#.#",
+    "#.B#..Q#.#",
+    "#A.#...#.#",
+    "##########",
+)
+# teleporter: (its layout letter, its colour on screen, [(destination, probability), ...])
+TELEPORTERS = {
+    "blue": ("B", "blue", [((1, 5), 1 / 3), ((5, 3), 1 / 3), ((4, 8), 1 / 3)]),
+    "green": ("G", "green", [((2, 2), 1 / 2), ((4, 8), 1 / 2)]),
+    "left purple": ("P", "purple", [((2, 8), 1 / 2), ((5, 3), 1 / 2)]),
+    "right purple": ("Q", "purple", [((5, 3), 1 / 2), ((8, 8), 1 / 2)]),
+}
+TELEPORT_GOAL = (8, 1)
+# Every open cell belongs to one region; the narrator names regions, and each teleporter's destinations lie
+# in different regions, so a sentence tells where each teleport landed.
+REGIONS = {
+    "blue room": [(x, y) for x in (1, 2) for y in (7, 8)],
+    "green room": [(x, y) for x in (1, 2) for y in (4, 5)],
+    "purple room": [(x, y) for x in (4, 5, 6) for y in (6, 7, 8)],
+    "top left corridor": [(x, y) for x in (1, 2) for y in (1, 2)],
+    "top corridor": [(x, 1) for x in range(3, 8)] + [(6, 2)],
+    "middle corridor": [(x, y) for x in (4, 5, 6) for y in (3, 4)],
+    "right corridor": [(8, y) for y in range(1, 9)],
+}
+# Columns of a teleporter narrator state: agent position and direction, the teleporter used on this step
+# (index into TELEPORTERS, -1 for none) and the index of the destination it drew (-1 for none).
+TELEPORT_STATE = ("x", "y", "dir", "teleporter", "destination")
+
+
+def teleport_distances():
+    """Steps from every cell to the goal when each teleporter may lead to its best destination (BFS)."""
+    from collections import deque
+    cells = {(x, y): c for y, row in enumerate(TELEPORT_LAYOUT) for x, c in enumerate(row) if c != "#"}
+    letters = {v[0]: v[2] for v in TELEPORTERS.values()}
+    dist, queue = {TELEPORT_GOAL: 0}, deque([TELEPORT_GOAL])
+    while queue:  # backwards from the goal: who reaches this cell in one move?
+        cell = queue.popleft()
+        for (x, y), c in cells.items():
+            if (x, y) in dist or c in letters:
+                continue
+            for nx, ny in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+                c2 = cells.get((nx, ny))
+                lands = [d for d, _ in letters[c2]] if c2 in letters else [(nx, ny)]
+                if c2 is not None and cell in lands:
+                    dist[(x, y)] = dist[cell] + 1
+                    queue.append((x, y))
+                    break
+    return dist
+
+
+class Teleporter(gym.Env):
+    """A 10x10 MiniGrid with four teleporters that move the agent to a random destination (paper suppl.).
+
+    Stepping forward into a teleporter moves the agent to one of its destinations, drawn with the
+    probabilities in TELEPORTERS from the env's own seeded RNG. Reward 1 - 0.9 * steps / 100 on reaching the
+    goal, which terminates; 3 actions; time limit 100 steps. Observation: the egocentric 7x7x3 symbolic view
+    and the compass direction, as for BabyAI. A teleporter is a MiniGrid floor tile in its colour.
+    """
+
+    metadata = {"render_modes": []}
+    max_steps = 100
+
+    def __init__(self):
+        from minigrid.core.grid import Grid
+        from minigrid.core.mission import MissionSpace
+        from minigrid.core.world_object import Floor, Goal, Wall
+        from minigrid.minigrid_env import MiniGridEnv
+
+        class _Grid(MiniGridEnv):
+            def _gen_grid(self, width, height):
+                self.grid = Grid(width, height)
+                for y, row in enumerate(TELEPORT_LAYOUT):
+                    for x, c in enumerate(row):
+                        if c == "#":
+                            self.grid.set(x, y, Wall())
+                        elif c == "*":
+                            self.grid.set(x, y, Goal())
+                        elif c == "A":
+                            self.agent_pos, self.agent_dir = (x, y), 0
+                for name, (letter, color, _) in TELEPORTERS.items():
+                    pos = next((x, y) for y, row in enumerate(TELEPORT_LAYOUT) for x, c in enumerate(row)
+                               if c == letter)
+                    self.grid.set(*pos, Floor(color))
+
+        self.env = _Grid(MissionSpace(lambda: "reach the goal"), width=10, height=10, max_steps=self.max_steps,
+                         see_through_walls=False)
+        self.positions = {name: next((x, y) for y, row in enumerate(TELEPORT_LAYOUT) for x, c in enumerate(row)
+                                     if c == letter) for name, (letter, _, _) in TELEPORTERS.items()}
+        self.action_space = gym.spaces.Discrete(3)
+        self.observation_space = gym.spaces.Dict({
+            "image": gym.spaces.Box(0, 255, (7, 7, 3), np.uint8),
+            "direction": gym.spaces.Discrete(4),
+        })
+
+    def _state(self, teleporter=-1, destination=-1):
+        u = self.env.unwrapped
+        return np.array([*u.agent_pos, u.agent_dir, teleporter, destination], np.int64)  # see TELEPORT_STATE
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        o, _ = self.env.reset(seed=seed)
+        return BabyAIGoToLocal._obs(o), {"narrator_state": self._state()}
+
+    def step(self, action):
+        o, reward, terminated, truncated, _ = self.env.step(int(action))
+        u, used = self.env.unwrapped, (-1, -1)
+        for i, (name, (_, _, targets)) in enumerate(TELEPORTERS.items()):
+            if tuple(u.agent_pos) == self.positions[name]:  # stepped onto a teleporter: draw where it leads
+                j = int(self.np_random.choice(len(targets), p=[p for _, p in targets]))
+                u.agent_pos, used = targets[j][0], (i, j)
+                o = u.gen_obs()
+        return BabyAIGoToLocal._obs(o), float(reward), terminated, truncated, {"narrator_state": self._state(*used)}
+
+
 def make_env(name: str, layout_seed: int = 100) -> gym.Env:
     if name == "babyai":
         return BabyAIGoToLocal(layout_seed)
+    if name == "teleport":
+        return Teleporter()
     raise ValueError(f"unknown environment {name!r}")

@@ -5,9 +5,11 @@ model never sees its input. Sentences are lowercase words from a fixed vocabular
 tokenizer is exact.
 """
 
+import re
+
 import numpy as np
 
-from envs import GOAL_TYPES, front_object
+from envs import GOAL_TYPES, REGIONS, TELEPORT_GOAL, TELEPORTERS, front_object, teleport_distances
 
 PAD, BOS, EOS = 0, 1, 2
 SPECIALS = ("<pad>", "<bos>", "<eos>")
@@ -81,3 +83,49 @@ def parse_babyai_goal(goal: str) -> tuple[str, str]:
             or words[4] not in GOAL_TYPES:
         raise ValueError(f"goal {goal!r} is not of the form 'go to the <colour> <key|ball|box>'")
     return words[3], words[4]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Stochastic teleporter: the region the agent starts in, each teleporter it goes through and where it lands,
+# then whether it reaches, moves towards or away from the goal. Each teleporter's destinations lie in
+# different regions, so where every teleport landed can be read back from the sentence.
+# ---------------------------------------------------------------------------------------------------------
+
+REGION_OF = {cell: name for name, cells in REGIONS.items() for cell in cells}
+GOAL_DISTANCE = teleport_distances()
+TELEPORT_ENDINGS = ("reach the goal", "move towards the goal", "move away from the goal",
+                    "stay as far from the goal")
+TELEPORT_VOCAB = Vocab(" ".join(["i start in the then take teleporter to and", *TELEPORT_ENDINGS, *REGIONS,
+                                 *TELEPORTERS]).split())
+
+
+def narrate_teleport(states: np.ndarray) -> str:
+    """states: (L, 5) narrator states (x, y, dir, teleporter, destination) of consecutive steps, L >= 1."""
+    states = np.asarray(states)
+    first, last = tuple(states[0, :2]), tuple(states[-1, :2])
+    sentence = f"i start in the {REGION_OF[first]}"
+    names = list(TELEPORTERS)
+    for row in states[1:]:  # a teleport recorded on the first state happened before the window
+        if row[3] >= 0:
+            name = names[row[3]]
+            sentence += f" then take the {name} teleporter to the {REGION_OF[TELEPORTERS[name][2][row[4]][0]]}"
+    if last == TELEPORT_GOAL:
+        ending = TELEPORT_ENDINGS[0]
+    elif GOAL_DISTANCE[last] < GOAL_DISTANCE[first]:
+        ending = TELEPORT_ENDINGS[1]
+    elif GOAL_DISTANCE[last] > GOAL_DISTANCE[first]:
+        ending = TELEPORT_ENDINGS[2]
+    else:
+        ending = TELEPORT_ENDINGS[3]
+    return f"{sentence} and {ending}"
+
+
+_TELEPORT_USE = rf"take the ({'|'.join(TELEPORTERS)}) teleporter to the ({'|'.join(REGIONS)})"
+_TELEPORT_SENTENCE = re.compile(rf"i start in the (?:{'|'.join(REGIONS)})((?: then {_TELEPORT_USE})*) and "
+                                rf"(?:{'|'.join(TELEPORT_ENDINGS)})")
+
+
+def read_teleports(sentence: str):
+    """The (teleporter, destination region) pairs a sentence says, in order; None if it does not parse."""
+    match = _TELEPORT_SENTENCE.fullmatch(sentence)
+    return None if match is None else re.findall(_TELEPORT_USE, match.group(1))

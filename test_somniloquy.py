@@ -452,3 +452,81 @@ def test_reward_decoding_with_a_goal_gives_the_same_first_hits():
     for a, b in zip(first(hits_full), first(hits_short)):
         assert torch.equal(a, b)
     assert short.shape[-1] <= full.shape[-1]
+
+
+# --- stochastic teleporter environment and narrator --------------------------------------------------------
+
+TELEPORT_APPROACH = {"blue": ((1, 7), 0), "green": ((1, 4), 0), "left purple": ((5, 6), 2),
+                     "right purple": ((5, 7), 0)}  # a cell beside each teleporter and the direction facing it
+
+
+def teleport_from(env, name, seed):
+    """Reset, stand beside teleporter ``name`` facing it, step forward: the narrator states of both steps."""
+    _, info = env.reset(seed=seed)
+    u = env.env.unwrapped
+    u.agent_pos, u.agent_dir = TELEPORT_APPROACH[name]
+    first = env._state()
+    _, _, _, _, info = env.step(2)
+    return np.stack([first, info["narrator_state"]])
+
+
+def test_teleporter_passes_the_gymnasium_env_checker():
+    from gymnasium.utils.env_checker import check_env
+    check_env(envs.make_env("teleport"), skip_render_check=True)
+
+
+def test_teleporter_probabilities_match_the_table():
+    env = envs.make_env("teleport")
+    for i, (name, (_, _, targets)) in enumerate(envs.TELEPORTERS.items()):
+        counts = np.zeros(len(targets))
+        for seed in range(600):
+            states = teleport_from(env, name, seed)
+            assert states[1, 3] == i
+            counts[states[1, 4]] += 1
+            assert tuple(states[1, :2]) == targets[states[1, 4]][0]  # landed where it says
+        assert np.allclose(counts / counts.sum(), [p for _, p in targets], atol=0.06), (name, counts)
+
+
+def test_teleporter_is_seeded_by_its_own_rng():
+    draws = [[teleport_from(envs.make_env("teleport"), "blue", seed)[1, 4] for seed in range(20)] for _ in range(2)]
+    assert draws[0] == draws[1] and len(set(draws[0])) > 1
+
+
+def test_teleport_narrator_names_every_landing_and_reads_back():
+    env = envs.make_env("teleport")
+    for name, (_, _, targets) in envs.TELEPORTERS.items():
+        for seed in range(30):
+            states = teleport_from(env, name, seed)
+            region = narrators.REGION_OF[targets[states[1, 4]][0]]
+            sentence = narrators.narrate_teleport(states)
+            assert f"take the {name} teleporter to the {region}" in sentence
+            assert narrators.read_teleports(sentence) == [(name, region)]
+            assert set(sentence.split()) <= set(narrators.TELEPORT_VOCAB.words)
+
+
+def test_teleport_narrator_goal_and_direction():
+    env = envs.make_env("teleport")
+    env.reset(seed=0)
+    u = env.env.unwrapped
+    u.agent_pos, u.agent_dir = (8, 3), 3  # two cells below the goal, facing it
+    states = [env._state()]
+    for _ in range(2):
+        _, reward, terminated, _, info = env.step(2)
+        states.append(info["narrator_state"])
+    assert terminated and reward == pytest.approx(1 - 0.9 * 2 / 100)
+    assert narrators.narrate_teleport(states) == "i start in the right corridor and reach the goal"
+    assert narrators.narrate_teleport(states[:2]).endswith("and move towards the goal")
+    assert narrators.narrate_teleport(states[1::-1]).endswith("and move away from the goal")
+    assert narrators.narrate_teleport(states[:1]) == "i start in the right corridor and stay as far from the goal"
+
+
+def test_reading_teleports_back_from_sentences():
+    read = narrators.read_teleports
+    assert read("i start in the blue room then take the blue teleporter to the purple room then take the right "
+                "purple teleporter to the right corridor and move towards the goal") == [
+        ("blue", "purple room"), ("right purple", "right corridor")]
+    assert read("i start in the blue room and stay as far from the goal") == []
+    for garbled in ("i start in the blue room then take the blue teleporter to the and reach the goal",
+                    "i start in the blue room then take the blue teleporter to the blue room the goal",
+                    "take the green teleporter to the purple room"):
+        assert read(garbled) is None
