@@ -26,7 +26,8 @@ Contents (top to bottom, leaves before what uses them):
     4. Replay buffer and translation windows (Algorithm 1, lines 7, 10, 14)
     5. World-model + translator training (Algorithm 1, lines 9-20)
     6. Language goal -> reward, and the actor-critic trained in imagination (Section 5, Algorithm 2)
-    7. Evaluators: held-out windows, real-env success, plan translation vs execution (suppl. Algorithm 1)
+    7. Evaluators: held-out windows, real-env success, plan translation vs execution (suppl. Algorithm 1),
+       the TVD of teleport outcomes read from translations (suppl. Algorithm 2)
     8. Exploration, checkpoints, the two phases, main()
 """
 
@@ -1055,6 +1056,30 @@ def evaluate_plans(env, wm, actor, narrate, cfg: Config, episodes=1):
             plans.append({"steps": n - 1, "plan": said, "translation": scored, "narration": narration,
                           "bleu4": sentence_bleu4(scored, narration)})
     return plans
+
+
+def teleport_tvd(sentences):
+    """Per-teleporter total variation distance between where a batch of plan translations says each
+    teleporter led and its true probabilities (supplementary Algorithm 2, research question 2).
+
+    Every use of a teleporter read from a sentence is one sample; a sentence that cannot be read counts, for
+    every teleporter, as one more outcome of its own, whose true probability is 0; so does a landing in a
+    region the teleporter never leads to. Returns {teleporter: TVD} for the teleporters the plans use.
+    """
+    readings = [narrators.read_teleports(s) for s in sentences]
+    unreadable = sum(r is None for r in readings)
+    uses = [use for r in readings if r for use in r]
+    tvd = {}
+    for name, (_, _, targets) in envs.TELEPORTERS.items():
+        landed = [region for teleporter, region in uses if teleporter == name]
+        if not landed:
+            continue
+        total = len(landed) + unreadable
+        true = {narrators.REGION_OF[cell]: p for cell, p in targets}
+        outcomes = set(landed) | set(true)
+        tvd[name] = 0.5 * (sum(abs(landed.count(o) / total - true.get(o, 0.0)) for o in outcomes)
+                           + unreadable / total)
+    return tvd
 
 
 # =========================================================================================================
