@@ -346,7 +346,7 @@ class RSSM(nn.Module):
         post = self.logits(self.posterior_net(torch.cat([h, embed], -1)))  # (B, S, K)
         return h, self.sample(post), post
 
-    def imagine(self, h, z, actions):
+    def open_loop(self, h, z, actions):
         """Open-loop prior rollout: start (W, D), (W, S*K); actions (W, L, A) one-hot -> h, z (W, L, ...)."""
         hs, zs = [], []
         for t in range(actions.shape[1]):
@@ -989,7 +989,7 @@ def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
     pos = pos.clamp(max=feat.shape[1] - 1)
     rows = torch.as_tensor(windows[:, :1], device=cfg.device)
     actions = F.one_hot(batch["action"][rows, pos], wm.actions).float()  # (W, M-1, A)
-    hs, zs = wm.rssm.imagine(start_feat[:, :D], start_feat[:, D:], actions)  # (W, M-1, D), (W, M-1, S*K)
+    hs, zs = wm.rssm.open_loop(start_feat[:, :D], start_feat[:, D:], actions)  # (W, M-1, D), (W, M-1, S*K)
     prior_feats = torch.cat([start_feat.unsqueeze(1), torch.cat([hs, zs], -1)], 1)  # (W, M, F)
     references = [narrate(episodes["narrator_state"][e, s:s + n]) for e, s, n in windows]
     report = {"windows": len(windows)}
