@@ -924,8 +924,9 @@ class ActorCritic(nn.Module):
             weight     1    g    0    0
         """
         cfg = self.cfg
+        value_logits = self.critic(feats)  # (B, H+1, 255): one critic pass serves the returns and its loss
         with torch.no_grad():
-            value = self.critic.predict(feats)  # (B, H+1)
+            value = two_hot_decode(value_logits)  # (B, H+1)
             slow = self.slow_critic.predict(feats)  # (B, H+1)
             ret = lambda_return(reward, cont, value, cfg.lam, cfg.gamma)  # (B, H)
             weight = torch.cumprod(cfg.gamma * cont, 1) / cfg.gamma  # (B, H+1); cont_0 = 1
@@ -936,8 +937,9 @@ class ActorCritic(nn.Module):
         logp_a = logp.gather(-1, actions.unsqueeze(-1)).squeeze(-1)  # (B, H)
         entropy = -(logp.exp() * logp).sum(-1)  # (B, H)
         actor_loss = -(weight * (logp_a * adv + cfg.entropy * entropy)).mean()
-        critic_loss = (weight * (self.critic.loss(feats[:, :-1], ret)
-                                 + self.critic.loss(feats[:, :-1], slow[:, :-1]))).mean()
+        bins = TWO_HOT_BINS.to(feats.device)
+        targets = two_hot(ret, bins) + two_hot(slow[:, :-1], bins)  # the return, and the slow critic's value
+        critic_loss = (weight * -(targets * value_logits[:, :-1].log_softmax(-1)).sum(-1)).mean()
         for opt, loss, net in ((self.actor_opt, actor_loss, self.actor), (self.critic_opt, critic_loss, self.critic)):
             opt.zero_grad(set_to_none=True)
             loss.backward()
