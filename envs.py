@@ -18,6 +18,11 @@ BABYAI_STATE = ("x", "y", "dir", "front_type", "front_color")
 GOAL_TYPES = ("key", "ball", "box")
 
 
+def minigrid_obs(o) -> dict:
+    """What the world model sees of a MiniGrid observation: the egocentric symbolic view and the compass."""
+    return {"image": o["image"], "direction": int(o["direction"])}
+
+
 class BabyAIGoToLocal(gym.Env):
     """BabyAI GoToLocal frozen in one layout, reward-free and termination-free (paper Section 6.2.2).
 
@@ -47,19 +52,15 @@ class BabyAIGoToLocal(gym.Env):
         fcolor = COLOR_TO_IDX[front.color] if front is not None else 0
         return np.array([*u.agent_pos, u.agent_dir, ftype, fcolor], np.int64)  # (5,) see BABYAI_STATE
 
-    @staticmethod
-    def _obs(o) -> dict:
-        return {"image": o["image"], "direction": int(o["direction"])}
-
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         with contextlib.redirect_stdout(io.StringIO()):  # minigrid prints "Sampling rejected ..." lines
             o, _ = self.env.reset(seed=self.layout_seed)
-        return self._obs(o), {"narrator_state": self._narrator_state()}
+        return minigrid_obs(o), {"narrator_state": self._narrator_state()}
 
     def step(self, action):
         o, _, _, truncated, _ = self.env.step(int(action))  # the mission's reward and termination are dropped
-        return self._obs(o), 0.0, False, truncated, {"narrator_state": self._narrator_state()}
+        return minigrid_obs(o), 0.0, False, truncated, {"narrator_state": self._narrator_state()}
 
     def objects(self) -> list[tuple[str, str]]:
         """(colour, type) of every object in the layout, for the goals the layout can offer."""
@@ -192,7 +193,7 @@ class Teleporter(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         o, _ = self.env.reset(seed=seed)
-        return BabyAIGoToLocal._obs(o), {"narrator_state": self._state()}
+        return minigrid_obs(o), {"narrator_state": self._state()}
 
     def step(self, action):
         o, reward, terminated, truncated, _ = self.env.step(int(action))
@@ -202,7 +203,7 @@ class Teleporter(gym.Env):
                 j = int(self.np_random.choice(len(targets), p=[p for _, p in targets]))
                 u.agent_pos, used = targets[j][0], (i, j)
                 o = u.gen_obs()
-        return BabyAIGoToLocal._obs(o), float(reward), terminated, truncated, {"narrator_state": self._state(*used)}
+        return minigrid_obs(o), float(reward), terminated, truncated, {"narrator_state": self._state(*used)}
 
 
 def make_env(name: str, layout_seed: int = 100) -> gym.Env:
