@@ -543,3 +543,20 @@ def test_teleport_tvd_on_a_hand_example():
     wrong = ["i start in the green room then take the green teleporter to the blue room and reach the goal"]
     assert S.teleport_tvd(wrong) == {"green": pytest.approx(1.0)}  # a destination it never leads to
     assert S.teleport_tvd(["i start in the blue room and stay as far from the goal"]) == {}
+
+
+def test_actor_critic_ignores_everything_after_a_terminal_state():
+    import copy
+    torch.manual_seed(0)
+    ac = S.ActorCritic(12, 3, tiny_config())
+    feats = torch.randn(4, 6, 12)  # B=4, H=5
+    reward, cont = S.first_hit_reward(torch.tensor([[0, 0, 1, 0, 0, 0]] * 4, dtype=torch.bool))
+    actions = torch.randint(0, 3, (4, 5))
+    other = actions.clone()
+    other[:, 2:] = (other[:, 2:] + 1) % 3  # different actions from the terminal state s_2 on
+    changed = actions.clone()
+    changed[:, 1] = (changed[:, 1] + 1) % 3  # the action that reaches the goal state does matter
+    loss = {name: copy.deepcopy(ac).update(feats, a, reward, cont)["actor_loss"]  # each from the same start
+            for name, a in (("same", actions), ("after", other), ("before", changed))}
+    assert loss["after"] == pytest.approx(loss["same"], abs=1e-7)
+    assert loss["before"] != pytest.approx(loss["same"], abs=1e-7)
