@@ -45,6 +45,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from sacrebleu.metrics import BLEU
 from tqdm import tqdm
 
 import envs
@@ -501,7 +502,9 @@ class Translator(nn.Module):
 
     @staticmethod
     def memory_mask(lengths, M):
-        return (torch.arange(M, device=lengths.device) < lengths.unsqueeze(1))[:, None, None, :]  # (W,1,1,M)
+        """Which of the M latents each sentence reads: lengths (R,) or (R, P) -> (R, 1, P, M), P = 1 for (R,)."""
+        grid = lengths.view(len(lengths), -1)  # (R, P)
+        return (torch.arange(M, device=lengths.device) < grid.unsqueeze(-1)).unsqueeze(1)  # (R, 1, P, M)
 
     def memory_kv(self, memory):
         return [layer.cross_attn.keys_values(memory) for layer in self.decoder]
@@ -544,7 +547,7 @@ class Translator(nn.Module):
         R, M, _ = feats.shape
         grid = lengths.view(R, -1)  # (R, P)
         memory_kv = self.memory_kv(self.encode(feats))  # per layer 2 x (R, H, M, d/H)
-        mask = (torch.arange(M, device=feats.device) < grid.unsqueeze(-1)).unsqueeze(1)  # (R, 1, P, M)
+        mask = self.memory_mask(lengths, M)  # (R, 1, P, M)
         tokens = torch.full(grid.shape, BOS, dtype=torch.long, device=feats.device)  # (R, P)
         done = torch.zeros(grid.shape, dtype=torch.bool, device=feats.device)
         H, d = self.decoder[0].self_attn.heads, self.embed_token.embedding_dim
@@ -581,7 +584,7 @@ class WorldModel(nn.Module):
         super().__init__()
         self.cfg, self.actions, self.vocab = cfg, actions, vocab
         cells = obs_space["image"].shape[0] * obs_space["image"].shape[1]
-        feat = cfg.deter + cfg.stoch * cfg.classes
+        self.feat_size = feat = cfg.deter + cfg.stoch * cfg.classes  # F, the size of s_hat = [h, z]
         self.encoder = GridEncoder(cells, cfg.hidden, cfg.hidden)
         self.rssm = RSSM(cfg.hidden, actions, cfg)
         self.decoder = GridDecoder(feat, cfg.hidden, cells)
@@ -590,7 +593,7 @@ class WorldModel(nn.Module):
         self.translator = Translator(feat, len(vocab), cfg)
 
     def observe(self, batch):
-        """Posterior features of a replayed chunk: feat (B, T, F) and posterior logits (B, T, S, K)."""
+        """Posterior pass over a replayed chunk: feat (B, T, F), h (B, T, D), posterior logits (B, T, S, K)."""
         embed = self.encoder(batch["obs"])  # (B, T, E)
         action = F.one_hot(batch["action"], self.actions).float()  # (B, T, A)
         h, z, post = self.rssm.observe(embed, action, batch["is_first"])
@@ -602,11 +605,12 @@ class WorldModel(nn.Module):
 # =========================================================================================================
 
 class Replay:
-    """Flat arrays of steps in arrival order. Step t stores x_t, a_{t-1} (the action that led to x_t, 0 at an
-    episode start), r_t, is_first_t, is_terminal_t and the narrator state s_t."""
+    """Flat arrays of steps in arrival order, filled whole episodes at a time. Step t stores x_t (``image``,
+    ``direction``), ``action`` a_{t-1} (the action that led to x_t, 0 at an episode start), ``is_first`` and
+    the narrator state s_t."""
 
     def __init__(self):
-        self.steps = {}
+        self.steps, self._flat = {}, None
 
     def add_episode(self, episode: dict):
         for key, value in episode.items():
@@ -620,7 +624,7 @@ class Replay:
         return self._flat
 
     def __len__(self):
-        return len(self.flat["is_first"]) if self.steps else 0
+        return sum(map(len, self.steps.get("is_first", [])))
 
     def sample(self, batch, length, rng):
         """Uniform chunks (B, T); the first step of every chunk is marked is_first (DreamerV3)."""
@@ -956,11 +960,12 @@ class ActorCritic(nn.Module):
 # 7. Evaluators: translations vs the narration of what truly happened; real-environment success
 # =========================================================================================================
 
+BLEU4 = BLEU(smooth_method="none", effective_order=False)  # uniform weights, no smoothing, brevity penalty
+
+
 def sentence_bleu4(hypothesis, reference):
-    """Sentence BLEU-4 as the paper scores it: uniform weights, no smoothing, brevity penalty (sacrebleu)."""
-    from sacrebleu.metrics import BLEU
-    bleu = BLEU(smooth_method="none", effective_order=False)
-    return bleu.sentence_score(hypothesis, [reference]).score / 100.0
+    """Sentence BLEU-4 as the paper scores it (sacrebleu), in [0, 1]; under 4 words scores 0."""
+    return BLEU4.sentence_score(hypothesis, [reference]).score / 100.0
 
 
 def sample_windows(episode_lengths, count, max_len, rng):
@@ -1206,7 +1211,7 @@ def policy_phase(wm, cfg: Config, env, narrate, goal_obj, wm_path, rng):
         replay_path = os.path.join(os.path.dirname(wm_path), "replay.npz")
         head, rate = train_extrinsic_reward(wm, dict(np.load(replay_path)), goal_obj, cfg, rng)
         print(f"extrinsic reward head trained on {replay_path} (goal test true on {100 * rate:.2f}% of steps)")
-    ac = ActorCritic(wm.cfg.deter + wm.cfg.stoch * wm.cfg.classes, wm.actions, cfg).to(cfg.device)
+    ac = ActorCritic(wm.feat_size, wm.actions, cfg).to(cfg.device)
     obs0, _ = env.reset()
     history, start = [], time.time()
     log = open(os.path.join(out_dir, "policy_metrics.jsonl"), "w")

@@ -54,7 +54,7 @@ def decode_time(wm_path, repeats=5):
     wm, _, cfg = S.load_world_model(wm_path, S.parse_config([]), env, adopt=True)
     wm.eval().requires_grad_(False)
     torch.manual_seed(0)
-    actor = S.Actor(cfg.deter + cfg.stoch * cfg.classes, wm.actions, cfg.hidden)
+    actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
     h, z = S.start_state(wm, env.reset()[0], cfg.imag_batch)
     feats, _ = S.imagine(wm, actor, h, z, cfg.horizon)
     lengths = torch.arange(2, cfg.horizon + 2).expand(cfg.imag_batch, cfg.horizon)
