@@ -451,18 +451,19 @@ class TransformerLayer(nn.Module):
         """Greedy step n for R x P sentences at once: x (R, P, d) is each sentence's newest token.
 
         Self-attention has a single query per sentence and reads the keys/values of tokens 0..n from
-        ``cache`` (preallocated (R, P, H, N, d/H) buffers, written at n); with one query, a broadcast product
-        beats both a fused attention kernel and thousands of tiny matmuls. All P sentences of row r share its memory, so cross-attention is one
-        attention with P queries per row.
+        ``cache`` (preallocated token-major (N, R, P, H, d/H) buffers, so writing step n is one contiguous
+        block); with one query, a broadcast product beats both a fused attention kernel and thousands of tiny
+        matmuls. All P sentences of row r share its memory, so cross-attention is one attention with P
+        queries per row.
         """
         attn, H = self.self_attn, self.self_attn.heads
         y = self.norm1(x)
-        q = attn.q(y).unflatten(-1, (H, -1)).unsqueeze(-2)  # (R, P, H, 1, d/H)
+        q = attn.q(y).unflatten(-1, (H, -1))  # (R, P, H, d/H)
         k, v = attn.kv(y).unflatten(-1, (2, H, -1)).unbind(-3)  # 2 x (R, P, H, d/H)
-        cache["k"][:, :, :, n], cache["v"][:, :, :, n] = k, v
-        keys, values = cache["k"][:, :, :, :n + 1], cache["v"][:, :, :, :n + 1]  # (R, P, H, n+1, d/H)
-        weights = ((q * keys).sum(-1, keepdim=True) / math.sqrt(q.shape[-1])).softmax(-2)  # (R, P, H, n+1, 1)
-        x = x + attn.out((weights * values).sum(-2).flatten(-2))  # (R, P, d)
+        cache["k"][n], cache["v"][n] = k, v
+        keys, values = cache["k"][:n + 1], cache["v"][:n + 1]  # (n+1, R, P, H, d/H)
+        weights = ((q * keys).sum(-1, keepdim=True) / math.sqrt(q.shape[-1])).softmax(0)  # (n+1, R, P, H, 1)
+        x = x + attn.out((weights * values).sum(0).flatten(-2))  # (R, P, d)
         q = self.cross_attn.q(self.norm2(x)).unflatten(-1, (H, -1)).transpose(1, 2)  # (R, H, P, d/H)
         y = F.scaled_dot_product_attention(q, *memory_kv, attn_mask=memory_mask)  # (R, H, P, d/H)
         x = x + self.cross_attn.out(y.transpose(1, 2).flatten(-2))  # (R, P, d)
@@ -551,7 +552,7 @@ class Translator(nn.Module):
         tokens = torch.full(grid.shape, BOS, dtype=torch.long, device=feats.device)  # (R, P)
         done = torch.zeros(grid.shape, dtype=torch.bool, device=feats.device)
         H, d = self.decoder[0].self_attn.heads, self.embed_token.embedding_dim
-        buffer = (*grid.shape, H, max_tokens - 1, d // H)  # (R, P, H, N, d/H)
+        buffer = (max_tokens - 1, *grid.shape, H, d // H)  # (N, R, P, H, d/H)
         caches = [{"k": feats.new_empty(buffer), "v": feats.new_empty(buffer)} for _ in self.decoder]
         out = torch.full((*grid.shape, max_tokens - 1), PAD, dtype=torch.long, device=feats.device)
         rows = torch.arange(R, device=feats.device)  # rows still being decoded
@@ -571,8 +572,10 @@ class Translator(nn.Module):
             if int(going.sum()) < 0.75 * len(rows):  # drop finished rows, now and then: copying costs too
                 rows, tokens, done, mask = rows[going], tokens[going], done[going], mask[going]
                 memory_kv = [(k[going], v[going]) for k, v in memory_kv]
-                for cache in caches:
-                    cache["k"], cache["v"] = cache["k"][going], cache["v"][going]
+                for cache in caches:  # only the n+1 tokens written so far are worth copying
+                    for key, full in cache.items():
+                        cache[key] = full.new_empty((len(full), int(going.sum()), *full.shape[2:]))
+                        cache[key][:n + 1] = full[:n + 1, going]
         out = out[..., :n + 1]  # (R, P, n)
         return out.squeeze(1) if lengths.dim() == 1 else out
 
