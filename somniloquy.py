@@ -1034,14 +1034,16 @@ def evaluate_policy(env, wm, actor, goal_obj, horizon, episodes):
 
 
 @torch.no_grad()
-def evaluate_plans(env, wm, actor, narrate, cfg: Config, episodes=1):
+def evaluate_plans(env, wm, actor, narrate, cfg: Config, plan_end, real_end=None, episodes=1):
     """Plan translation vs plan execution (supplementary Algorithm 1, research question 1).
 
     From the posterior of the current real state, imagine ``plan_len`` steps with the greedy actor and
     translate the plan (what the agent says before acting); execute the same actions open-loop in the real
-    env and narrate the real states; score sentence BLEU-4; start the next plan from the new real state;
-    repeat until the env ends the episode (BabyAI: its 64-step time limit). A plan cut short by the
-    episode's end is scored on the translation of its executed prefix.
+    env and narrate the real states; score sentence BLEU-4; start the next plan from the new real state.
+    As in the paper, this repeats "until either the episode actually terminates, or the world model predicts
+    the episode terminates": ``plan_end(feats)`` is the step of the plan at which the model predicts the
+    end (``plan_len`` if it does not), ``real_end(info)`` ends the real episode beyond the env's own flags
+    (a BabyAI mission ends at its goal). The last plan is scored on the translation of the part executed.
     """
     plans, f = [], PosteriorFilter(wm)
     for _ in range(episodes):
@@ -1051,14 +1053,16 @@ def evaluate_plans(env, wm, actor, narrate, cfg: Config, episodes=1):
         while not done:
             feats, actions = imagine(wm, actor, f.h, f.z, cfg.plan_len, greedy=True)  # (1, P+1, F), (1, P)
             said = wm.vocab.decode(wm.translator.greedy(feats, torch.tensor([feats.shape[1]]), cfg.max_tokens)[0])
+            end = plan_end(feats)
             states = [info["narrator_state"]]
-            for action in actions[0].tolist():
+            for action in actions[0, :end].tolist():
                 obs, _, terminated, truncated, info = env.step(action)
                 f.step(obs, action)
                 states.append(info["narrator_state"])
-                done = terminated or truncated
+                done = terminated or truncated or bool(real_end and real_end(info))
                 if done:
                     break
+            done = done or end < cfg.plan_len
             n = len(states)
             scored = said if n == feats.shape[1] else wm.vocab.decode(
                 wm.translator.greedy(feats[:, :n], torch.tensor([n]), cfg.max_tokens)[0])
@@ -1241,7 +1245,10 @@ def policy_phase(wm, cfg: Config, env, narrate, goal_obj, wm_path, rng):
         log.write(json.dumps(row) + "\n")
     log.close()
     plot_success(history, cfg, os.path.join(out_dir, "success.png"))
-    plans = evaluate_plans(env, wm, ac.actor, narrate, cfg)
+    # The model predicts the end where the language reward does: at the first prefix that says the goal.
+    plans = evaluate_plans(env, wm, ac.actor, narrate, cfg,
+                           plan_end=lambda feats: min(cfg.plan_len, int(translation_reward(wm, feats, goal_ids)[1].sum())),
+                           real_end=lambda info: envs.babyai_goal_reached(info["narrator_state"], *goal_obj))
     real = history[-1]["real_success"]
     report = {"goal": cfg.goal, "reward": cfg.reward, "real_success": real, "episodes": cfg.eval_episodes,
               "first_full_success_update": next((r["update"] for r in history

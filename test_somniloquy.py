@@ -560,3 +560,20 @@ def test_actor_critic_ignores_everything_after_a_terminal_state():
             for name, a in (("same", actions), ("after", other), ("before", changed))}
     assert loss["after"] == pytest.approx(loss["same"], abs=1e-7)
     assert loss["before"] != pytest.approx(loss["same"], abs=1e-7)
+
+
+def test_plan_evaluation_stops_where_the_model_or_the_episode_ends():
+    cfg = tiny_config("--plan-len", "15")
+    env = envs.make_env("babyai")
+    wm = S.make_world_model(env, cfg).eval()
+    actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
+    full = S.evaluate_plans(env, wm, actor, narrate_babyai, cfg, plan_end=lambda feats: cfg.plan_len)
+    assert [p["steps"] for p in full] == [15, 15, 15, 15, 4]  # the env's 64-step limit ends the last one
+    for p in full:
+        assert 0 <= p["bleu4"] <= 1 and len(p["narration"].split()) >= 4
+    predicted = S.evaluate_plans(env, wm, actor, narrate_babyai, cfg, plan_end=lambda feats: 6)
+    assert [p["steps"] for p in predicted] == [6]  # the model predicts the end after 6 steps
+    steps = iter(range(1, 100))
+    real = S.evaluate_plans(env, wm, actor, narrate_babyai, cfg, plan_end=lambda feats: cfg.plan_len,
+                            real_end=lambda info: next(steps) == 20)
+    assert [p["steps"] for p in real] == [15, 5]  # the real episode ends at its 20th step
