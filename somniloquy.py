@@ -65,11 +65,13 @@ def flag(default, help_text, **kw):
 
 @dataclass
 class Config:
-    env: str = flag("babyai", "environment", choices=["babyai"])
+    env: str = flag("babyai", "environment: babyai (language goals, Algorithm 2) or teleport (online training, "
+                    "TVD)", choices=["babyai", "teleport"])
     layout_seed: int = flag(100, "BabyAI layout seed (100 holds each of the paper's four goal objects once)")
     seed: int = flag(0, "seed of the exploration policy, the replay sampling and the networks")
     device: str = flag("cpu", "torch device, e.g. cpu or cuda")
-    run_dir: str = flag("", "where checkpoints and metrics go (default runs/<env>-layout<layout_seed>)")
+    run_dir: str = flag("", "where checkpoints and metrics go (default runs/babyai-layout<layout_seed>, "
+                        "runs/teleport[-detached]-seed<seed>)")
     retrain: bool = flag(False, "train a new world model even if the run directory holds one")
     # data (Section 6.1.2: 50K steps of a uniform random policy, no reward, no termination)
     explore_steps: int = flag(50_000, "environment steps of uniform-random exploration to train on")
@@ -117,6 +119,15 @@ class Config:
     eval_every: int = flag(25, "policy updates between real-environment evaluations")
     eval_episodes: int = flag(10, "real episodes per evaluation")
     plan_len: int = flag(15, "imagined steps of a plan in the plan-translation evaluation")
+    # online training on the stochastic teleporter (Algorithm 1 with acting; research questions 2, 3)
+    env_steps: int = flag(30_000, "teleport: environment steps of online training, prefill included")
+    prefill: int = flag(2_000, "teleport: uniform-random steps collected before training starts")
+    train_every: int = flag(16, "teleport: env steps per update of world model + translator + actor-critic "
+                            "(train ratio = batch * seq-len / train-every replayed steps per env step)")
+    ac_horizon: int = flag(15, "teleport: imagination horizon of the actor-critic (DreamerV3's 15)")
+    tvd_every: int = flag(5_000, "teleport: env steps between TVD evaluations")
+    tvd_episodes: int = flag(15, "teleport: real episodes per TVD evaluation")
+    tvd_plans: int = flag(30, "teleport: plans with sampled latents drawn from each start state")
     # logging
     log_every: int = flag(50, "updates between metric lines")
 
@@ -126,6 +137,9 @@ WORLD_MODEL_KEYS = ("env", "layout_seed", "seed", "explore_steps", "deter", "sto
                     "unimix", "free_bits", "beta_pred", "beta_dyn", "beta_rep", "wm_lr", "batch", "seq_len",
                     "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "dropout", "window",
                     "max_tokens", "trans_windows", "beta_trans", "detach_translator")
+# ... and what an online teleporter run was trained with, its actor-critic included.
+ONLINE_KEYS = WORLD_MODEL_KEYS + ("env_steps", "prefill", "train_every", "ac_horizon", "actor_lr", "critic_lr",
+                                  "entropy", "gamma", "lam")
 
 
 def parse_config(argv=None) -> Config:
@@ -142,7 +156,8 @@ def parse_config(argv=None) -> Config:
     cfg = Config(**vars(args))
     positive = ("explore_steps", "eval_windows", "deter", "stoch", "classes", "hidden", "batch", "seq_len",
                 "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "window", "trans_windows",
-                "log_every", "policy_updates", "horizon", "imag_batch", "eval_every", "eval_episodes", "plan_len")
+                "log_every", "policy_updates", "horizon", "imag_batch", "eval_every", "eval_episodes", "plan_len",
+                "env_steps", "prefill", "train_every", "ac_horizon", "tvd_every", "tvd_episodes", "tvd_plans")
     for name in positive:
         if getattr(cfg, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
@@ -154,6 +169,10 @@ def parse_config(argv=None) -> Config:
         parser.error("--unimix and --dropout must lie in [0, 1)")
     if cfg.explore_steps < cfg.seq_len:
         parser.error(f"--explore-steps ({cfg.explore_steps}) must be at least --seq-len ({cfg.seq_len})")
+    if cfg.env == "teleport" and cfg.goal:
+        parser.error("--goal is for --env babyai; the teleporter trains on its task reward")
+    if cfg.env == "teleport" and cfg.prefill < cfg.seq_len:
+        parser.error(f"--prefill ({cfg.prefill}) must be at least --seq-len ({cfg.seq_len})")
     if cfg.horizon + 1 > cfg.window or cfg.plan_len + 1 > cfg.window:
         parser.error(f"--horizon and --plan-len must be below --window ({cfg.window}): the translator reads "
                      "at most --window latent states")
@@ -609,8 +628,9 @@ class WorldModel(nn.Module):
 
 class Replay:
     """Flat arrays of steps in arrival order, filled whole episodes at a time. Step t stores x_t (``image``,
-    ``direction``), ``action`` a_{t-1} (the action that led to x_t, 0 at an episode start), ``is_first`` and
-    the narrator state s_t."""
+    ``direction``), ``action`` a_{t-1} (the action that led to x_t, 0 at an episode start), ``reward`` r_t
+    (received on arriving in x_t), ``is_terminal`` (x_t ends the episode; a time-out does not), ``is_first``
+    and the narrator state s_t (line 7)."""
 
     def __init__(self):
         self.steps, self._flat = {}, None
@@ -681,42 +701,50 @@ def narrate_windows(narrate, vocab, states, windows, max_tokens):
 
 def to_torch(batch, device):
     return {"obs": {k: torch.as_tensor(batch[k], device=device) for k in ("image", "direction")},
-            "action": torch.as_tensor(batch["action"], device=device),
-            "is_first": torch.as_tensor(batch["is_first"], device=device)}
+            **{k: torch.as_tensor(batch[k], device=device)
+               for k in ("action", "is_first", "reward", "is_terminal") if k in batch}}
 
 
 def world_model_loss(wm: WorldModel, batch, windows, tokens):
     """L_model = beta_pred L_pred + beta_dyn L_dyn + beta_rep L_rep + beta_trans L_trans (line 20).
 
     batch: a replayed chunk as tensors; windows (W, 3) cut from it; tokens (W, N) the narrations.
+    L_pred holds the reward and continue heads where the env gives a reward (the teleporter); BabyAI's
+    exploration is reward- and termination-free (Section 6.1.2), so there they stay untrained.
+    Also returns the posterior feats (B, T, F), detached: the actor-critic's start states.
     """
     cfg = wm.cfg
     feat, h, post = wm.observe(batch)  # (B, T, F), (B, T, D), (B, T, S, K)        lines 11, 13
     prior = wm.rssm.prior(h)  # (B, T, S, K)
     dyn, rep = kl_losses(post, prior, cfg.free_bits)  # line 12
     pred = wm.decoder.nll(feat, batch["obs"]).mean()
+    if cfg.env != "babyai":
+        pred = pred + wm.reward.loss(feat, batch["reward"].float()).mean() + F.binary_cross_entropy_with_logits(
+            wm.cont(feat).squeeze(-1), 1.0 - batch["is_terminal"].float())  # time-outs are not terminal
     # Translation (lines 14-19): option (a) lets the loss shape the latents, option (b) detaches them
     src = feat.detach() if cfg.detach_translator else feat
     window_feats, lengths = gather_windows(src, windows, cfg.window)  # (W, M, F), (W,)
     trans = wm.translator.loss(window_feats, lengths, tokens)
     loss = cfg.beta_pred * pred + cfg.beta_dyn * dyn + cfg.beta_rep * rep + cfg.beta_trans * trans
-    return loss, {"loss/pred": pred, "loss/dyn": dyn, "loss/rep": rep, "loss/trans": trans}
+    return loss, {"loss/pred": pred, "loss/dyn": dyn, "loss/rep": rep, "loss/trans": trans}, feat.detach()
 
 
 def train_step(wm, opt, replay, narrate, cfg: Config, rng):
-    """One world-model + translator update on a replayed batch."""
+    """One world-model + translator update on a replayed batch; returns metrics, the gradient norm and the
+    batch's posterior feats (B, T, F) with its is_terminal flags (B, T)."""
     chunk = replay.sample(cfg.batch, cfg.seq_len, rng)  # line 10
     windows = cut_windows(chunk["is_first"], cfg.window, rng)  # line 14
     if len(windows) > cfg.trans_windows:  # a random subset: the translator's cost grows with W
         windows = windows[rng.choice(len(windows), cfg.trans_windows, replace=False)]
     tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
                                              cfg.max_tokens), device=cfg.device)  # line 15
-    loss, metrics = world_model_loss(wm, to_torch(chunk, cfg.device), windows, tokens)  # lines 11-19
+    batch = to_torch(chunk, cfg.device)
+    loss, metrics, feat = world_model_loss(wm, batch, windows, tokens)  # lines 11-19
     opt.zero_grad(set_to_none=True)
     loss.backward()
     grad_norm = nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
     opt.step()  # line 20
-    return metrics, grad_norm
+    return metrics, grad_norm, feat, batch["is_terminal"]
 
 
 def train_world_model(wm, replay, narrate, cfg: Config, rng, log_path=None):
@@ -726,7 +754,7 @@ def train_world_model(wm, replay, narrate, cfg: Config, rng, log_path=None):
     start = time.time()
     bar = tqdm(range(1, cfg.updates + 1), desc="world model", unit="upd", dynamic_ncols=True)
     for update in bar:
-        metrics, grad_norm = train_step(wm, opt, replay, narrate, cfg, rng)
+        metrics, grad_norm, _, _ = train_step(wm, opt, replay, narrate, cfg, rng)
         if update % cfg.log_every == 0 or update == cfg.updates:
             row = {"update": update, **{k: round(float(v.detach()), 4) for k, v in metrics.items()},
                    "grad_norm": round(float(grad_norm), 2), "time_s": round(time.time() - start, 1)}
@@ -959,6 +987,22 @@ class ActorCritic(nn.Module):
                 "entropy": entropy.mean().item(), "return_scale": scale}
 
 
+def task_actor_critic(wm, ac, feat, is_terminal, horizon):
+    """The actor-critic step of online DreamerV3 training (the teleporter): imagine ``horizon`` steps from
+    every posterior state of the replayed batch, on the learned reward and continue heads.
+
+    feat (B, T, F) posterior feats of the world model's batch (detached), is_terminal (B, T).
+    """
+    D = wm.rssm.D
+    start = feat.flatten(0, 1)  # (B*T, F)
+    feats, actions = imagine(wm, ac.actor, start[:, :D], start[:, D:], horizon)  # (B*T, H+1, F), (B*T, H)
+    with torch.no_grad():
+        reward = wm.reward.predict(feats)  # (B*T, H+1)
+        cont = torch.sigmoid(wm.cont(feats)).squeeze(-1)  # (B*T, H+1): the predicted P(not terminal)
+        cont[:, 0] = 1.0 - is_terminal.flatten().float()  # a real terminal start leads nowhere
+    return ac.update(feats, actions, reward, cont)
+
+
 # =========================================================================================================
 # 7. Evaluators: translations vs the narration of what truly happened; real-environment success
 # =========================================================================================================
@@ -1075,12 +1119,17 @@ def evaluate_plans(env, wm, actor, narrate, cfg: Config, plan_end, real_end=None
 def teleport_tvd(sentences):
     """Per-teleporter total variation distance between where a batch of plan translations says each
     teleporter led and its true probabilities (supplementary Algorithm 2, research question 2).
+    Returns {teleporter: TVD} for the teleporters the plans use; see tvd_of_readings."""
+    return tvd_of_readings([narrators.read_teleports(s) for s in sentences])
 
-    Every use of a teleporter read from a sentence is one sample; a sentence that cannot be read counts, for
-    every teleporter, as one more outcome of its own, whose true probability is 0; so does a landing in a
-    region the teleporter never leads to. Returns {teleporter: TVD} for the teleporters the plans use.
+
+def tvd_of_readings(readings):
+    """readings: per sentence, its (teleporter, region) uses, or None where the sentence cannot be read.
+
+    Every use of a teleporter is one sample; a sentence that cannot be read counts, for every teleporter,
+    as one more outcome of its own, whose true probability is 0; so does a landing in a region the
+    teleporter never leads to.
     """
-    readings = [narrators.read_teleports(s) for s in sentences]
     unreadable = sum(r is None for r in readings)
     uses = [use for r in readings if r for use in r]
     tvd = {}
@@ -1096,29 +1145,100 @@ def teleport_tvd(sentences):
     return tvd
 
 
+def perfect_readings(readings, rng):
+    """The same teleporter uses with every landing drawn from the true probabilities: what a perfect world
+    model and translator would say. Its TVD is the floor that a finite number of plans leaves."""
+    def draw(name):
+        targets = envs.TELEPORTERS[name][2]
+        return narrators.REGION_OF[targets[rng.choice(len(targets), p=[p for _, p in targets])][0]]
+    return [[(name, draw(name)) for name, _ in r] for r in readings if r is not None]
+
+
+@torch.no_grad()
+def evaluate_tvd(env, wm, actor, cfg: Config, rng):
+    """The stochastic evaluation (supplementary Algorithm 2) and the evaluation return, on the same episodes.
+
+    From each start state of an episode, draw ``tvd_plans`` plans of ``plan_len`` steps with sampled
+    latents and the policy's sampled actions, translate them, read back where each teleporter led; TVD per
+    teleporter against the truth, averaged over the teleporters the plans use; then the agent moves on by
+    executing its policy for ``plan_len`` steps. Averaged over all start states of ``tvd_episodes`` episodes.
+    Also: the TVD of the counts pooled over all plans, and the floor of both for a perfect model.
+    """
+    n, f = cfg.tvd_plans, PosteriorFilter(wm)
+    per_start, floor, readings_all, returns, examples = [], [], [], [], []
+    for _ in range(cfg.tvd_episodes):
+        obs, info = env.reset()
+        f.reset(obs)
+        done, ret = False, 0.0
+        while not done:
+            h, z = f.h.expand(n, -1), wm.rssm.sample(f.post.expand(n, -1, -1))  # (n, D), (n, S*K)
+            feats, _ = imagine(wm, actor, h, z, cfg.plan_len)  # (n, P+1, F)
+            ids = wm.translator.greedy(feats, torch.full((n,), feats.shape[1]), cfg.max_tokens)  # (n, N')
+            sentences = [wm.vocab.decode(row) for row in ids]
+            readings = [narrators.read_teleports(s) for s in sentences]
+            tvd = tvd_of_readings(readings)
+            if tvd:
+                per_start.append(float(np.mean(list(tvd.values()))))
+                floor.append(float(np.mean(list(tvd_of_readings(perfect_readings(readings, rng)).values()))))
+                if len(examples) < 3:
+                    examples.append({"tvd": tvd, "plans": sentences[:5]})
+            readings_all += readings
+            for _ in range(cfg.plan_len):
+                action = int(actor.sample(f.feat))
+                obs, reward, terminated, truncated, info = env.step(action)
+                f.step(obs, action)
+                ret, done = ret + reward, terminated or truncated
+                if done:
+                    break
+        returns.append(ret)
+    pooled = tvd_of_readings(readings_all)
+    nan = float("nan")
+    return {"mean_tvd": float(np.mean(per_start)) if per_start else nan,
+            "floor_tvd": float(np.mean(floor)) if floor else nan,
+            "pooled_tvd": float(np.mean(list(pooled.values()))) if pooled else nan,
+            "pooled_floor_tvd": float(np.mean(list(tvd_of_readings(perfect_readings(readings_all, rng)).values())))
+            if pooled else nan,
+            "pooled_per_teleporter": pooled, "start_states": len(per_start),
+            "unreadable": sum(r is None for r in readings_all) / max(1, len(readings_all)),
+            "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
+            "examples": examples}
+
+
 # =========================================================================================================
 # 8. Exploration, checkpoints, the two phases of Section 6.1.2, main()
 # =========================================================================================================
 
+def start_episode(obs, info):
+    """A new episode record: lists of the replay's keys, holding x_0."""
+    return {"image": [obs["image"]], "direction": [obs["direction"]], "action": [0], "reward": [0.0],
+            "is_terminal": [False], "is_first": [True], "narrator_state": [info["narrator_state"]]}
+
+
+def record_step(ep, obs, action, reward, terminated, info):
+    for key, value in (("image", obs["image"]), ("direction", obs["direction"]), ("action", action),
+                       ("reward", reward), ("is_terminal", terminated), ("is_first", False),
+                       ("narrator_state", info["narrator_state"])):
+        ep[key].append(value)
+
+
+def finish_episode(ep):
+    return {k: np.asarray(v) for k, v in ep.items()}
+
+
 def explore(env, steps, rng, desc="explore"):
-    """Uniform-random exploration in whole episodes (the env truncates them), as a list of episode dicts."""
+    """Uniform-random exploration in whole episodes (the env ends them), as a list of episode dicts."""
     episodes, total = [], 0
     with tqdm(total=steps, desc=desc, unit="step", dynamic_ncols=True) as bar:
         while total < steps:
             obs, info = env.reset()
-            ep = {"image": [obs["image"]], "direction": [obs["direction"]], "action": [0], "is_first": [True],
-                  "narrator_state": [info["narrator_state"]]}
-            done = False
+            ep, done = start_episode(obs, info), False
             while not done and total < steps:
                 action = int(rng.integers(env.action_space.n))
-                obs, _, terminated, truncated, info = env.step(action)
-                for key, value in (("image", obs["image"]), ("direction", obs["direction"]),
-                                   ("action", action), ("is_first", False),
-                                   ("narrator_state", info["narrator_state"])):
-                    ep[key].append(value)
+                obs, reward, terminated, truncated, info = env.step(action)
+                record_step(ep, obs, action, reward, terminated, info)
                 done, total = terminated or truncated, total + 1
                 bar.update(1)
-            episodes.append({k: np.asarray(v) for k, v in ep.items()})
+            episodes.append(finish_episode(ep))
     return episodes
 
 
@@ -1127,25 +1247,33 @@ def stack_episodes(episodes):
     return {k: np.stack([ep[k] for ep in episodes]) for k in episodes[0]}
 
 
-def world_model_settings(cfg: Config) -> dict:
-    return {k: getattr(cfg, k) for k in WORLD_MODEL_KEYS}
+def world_model_settings(cfg: Config, keys=WORLD_MODEL_KEYS) -> dict:
+    return {k: getattr(cfg, k) for k in keys}
 
 
 class CheckpointMismatch(Exception):
     pass
 
 
+NARRATORS = {"babyai": (narrators.narrate_babyai, narrators.BABYAI_VOCAB),
+             "teleport": (narrators.narrate_teleport, narrators.TELEPORT_VOCAB)}
+
+
 def make_world_model(env, cfg: Config):
-    return WorldModel(env.observation_space, env.action_space.n, narrators.BABYAI_VOCAB, cfg).to(cfg.device)
+    vocab = NARRATORS[cfg.env][1]
+    return WorldModel(env.observation_space, env.action_space.n, vocab, cfg).to(cfg.device)
 
 
-def load_world_model(path, cfg: Config, env, adopt=False):
-    """Load a saved world model. A checkpoint trained with other settings is refused, unless ``adopt``
-    (an explicitly named checkpoint): then its settings replace cfg's, and only another environment or
-    layout is refused. Returns the model, the checkpoint and the config in force."""
-    ckpt = torch.load(path, map_location=cfg.device, weights_only=False)
-    saved = ckpt.get("settings", {})
-    keys = ("env", "layout_seed") if adopt else WORLD_MODEL_KEYS
+def load_world_model(path, cfg: Config, env, adopt=False, keys=WORLD_MODEL_KEYS):
+    """Load a saved world model. A checkpoint trained with other settings (``keys``) is refused, unless
+    ``adopt`` (an explicitly named checkpoint): then its settings replace cfg's, and only another environment
+    or layout is refused. Returns the model, the checkpoint and the config in force."""
+    try:
+        ckpt = torch.load(path, map_location=cfg.device, weights_only=False)
+        saved = ckpt["settings"]
+    except Exception as e:  # not a checkpoint of ours: say so instead of a traceback
+        raise CheckpointMismatch(f"{path} is not a Somniloquy checkpoint ({type(e).__name__})") from None
+    keys = ("env", "layout_seed") if adopt else keys
     diff = [f"--{k.replace('_', '-')} {saved.get(k)!r} (asked {getattr(cfg, k)!r})" for k in keys
             if saved.get(k) != getattr(cfg, k)]
     if diff:
@@ -1283,12 +1411,133 @@ def plot_success(history, cfg: Config, path):
     plt.close(fig)
 
 
+# --- Online training on the stochastic teleporter (Algorithm 1 with acting; research questions 2, 3) ---------
+
+def plan_end_from_cont(wm, cfg: Config):
+    """Where the world model predicts that a plan's episode ends: the first state whose continue head says
+    terminal (the number of steps up to it), else ``plan_len``."""
+    def plan_end(feats):
+        terminal = torch.sigmoid(wm.cont(feats[0, 1:])).squeeze(-1) < 0.5  # (P,)
+        return int(terminal.float().argmax()) + 1 if bool(terminal.any()) else cfg.plan_len
+    return plan_end
+
+
+def online_phase(cfg: Config, env, run_dir, rng):
+    """DreamerV3's online loop with Somniloquy's translator (Algorithm 1): a random prefill, then act with the
+    current policy, store transitions and narrator states, and every ``train_every`` env steps update the
+    world model + translator (lines 9-20) and the actor-critic in imagination from the batch's posterior
+    states. Every ``tvd_every`` env steps, the stochastic evaluation and the evaluation return."""
+    ckpt_path = os.path.join(run_dir, "somniloquy.pt")
+    if cfg.world_model or (os.path.exists(ckpt_path) and not cfg.retrain):
+        path = cfg.world_model or ckpt_path
+        wm, ckpt, cfg = load_world_model(path, cfg, env, adopt=bool(cfg.world_model), keys=ONLINE_KEYS)
+        ac = ActorCritic(wm.feat_size, wm.actions, cfg).to(cfg.device)
+        ac.actor.load_state_dict(ckpt["actor"])
+        print(f"reusing the trained run in {path}" + ("" if cfg.world_model else " (pass --retrain to train anew)"))
+        return final_report(cfg, env, wm.eval().requires_grad_(False), ac.actor, os.path.dirname(path), rng)
+    os.makedirs(run_dir, exist_ok=True)
+    narrate = NARRATORS[cfg.env][0]
+    wm = make_world_model(env, cfg)
+    ac = ActorCritic(wm.feat_size, wm.actions, cfg).to(cfg.device)
+    opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
+    replay = Replay()
+    for ep in explore(env, cfg.prefill, rng, desc="prefill"):
+        replay.add_episode(ep)
+    log = open(os.path.join(run_dir, "metrics.jsonl"), "w")
+    history, returns, updates, start = [], [], 0, time.time()
+    f = PosteriorFilter(wm)
+    obs, info = env.reset()
+    f.reset(obs)
+    ep, ep_return = start_episode(obs, info), 0.0
+    bar = tqdm(total=cfg.env_steps, initial=cfg.prefill, desc="online", unit="step", dynamic_ncols=True)
+    for step in range(cfg.prefill + 1, cfg.env_steps + 1):
+        with torch.no_grad():
+            action = int(ac.actor.sample(f.feat))  # lines 4-6: act from the posterior of the real state
+        obs, reward, terminated, truncated, info = env.step(action)
+        record_step(ep, obs, action, reward, terminated, info)  # line 7
+        f.step(obs, action)
+        ep_return += reward
+        if terminated or truncated:
+            replay.add_episode(finish_episode(ep))
+            returns.append(ep_return)
+            obs, info = env.reset()
+            f.reset(obs)
+            ep, ep_return = start_episode(obs, info), 0.0
+        bar.update(1)
+        if step % cfg.train_every == 0:
+            metrics, grad_norm, feat, is_terminal = train_step(wm, opt, replay, narrate, cfg, rng)
+            ac_metrics = task_actor_critic(wm, ac, feat, is_terminal, cfg.ac_horizon)
+            updates += 1
+            if updates % cfg.log_every == 0:
+                row = {"env_steps": step, "updates": updates,
+                       **{k: round(float(v.detach()), 4) for k, v in metrics.items()},
+                       **{k: round(v, 5) for k, v in ac_metrics.items()}, "grad_norm": round(float(grad_norm), 2),
+                       "train_return": round(float(np.mean(returns[-20:])), 3) if returns else None,
+                       "time_s": round(time.time() - start, 1)}
+                log.write(json.dumps(row) + "\n"), log.flush()
+        if step % cfg.tvd_every == 0 or step == cfg.env_steps:
+            wm.eval()  # no translator dropout while evaluating
+            result = evaluate_tvd(env, wm, ac.actor, cfg, rng)
+            wm.train()
+            row = {"env_steps": step, "updates": updates, "time_s": round(time.time() - start, 1),
+                   **{k: v for k, v in result.items() if k != "examples"}}
+            history.append(row)
+            log.write(json.dumps(row) + "\n"), log.flush()
+            bar.set_postfix(tvd=f"{row['mean_tvd']:.3f}", ret=f"{row['return']:.2f}")
+    bar.close(), log.close()
+    plot_tvd(history, cfg, os.path.join(run_dir, "tvd.png"))
+    ckpt = {"settings": world_model_settings(cfg, ONLINE_KEYS), "state_dict": wm.state_dict(),
+            "vocab": wm.vocab.words, "actor": ac.actor.state_dict(), "critic": ac.critic.state_dict(),
+            "history": history, "train_s": round(time.time() - start, 1)}
+    save_atomic(ckpt, ckpt_path)
+    print(f"saved {ckpt_path}; online training {ckpt['train_s']:.0f} s")
+    return final_report(cfg, env, wm.eval().requires_grad_(False), ac.actor, run_dir, rng, history)
+
+
+def final_report(cfg: Config, env, wm, actor, run_dir, rng, history=None):
+    """The last TVD evaluation (rerun when a saved run is reused), the plan-translation BLEU-4, the summary."""
+    final = history[-1] if history else evaluate_tvd(env, wm, actor, cfg, rng)
+    plans = evaluate_plans(env, wm, actor, NARRATORS[cfg.env][0], cfg, plan_end=plan_end_from_cont(wm, cfg),
+                           episodes=3)
+    report = {**{k: v for k, v in final.items() if k != "examples"},
+              "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plans}
+    with open(os.path.join(run_dir, "report.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    print("the agent's plan, said before acting  ->  what then happened (stochastic: they may differ):")
+    for p in plans[:4]:
+        print(f"  [{p['steps']:2d} steps] {p['plan']}\n             -> {p['narration']}   (BLEU-4 {p['bleu4']:.2f})")
+    print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (informative: outcomes are random); report.json, "
+          f"metrics.jsonl and tvd.png in {run_dir}")
+    print(f"final mean TVD {final['mean_tvd']:.3f} (a perfect model with as many plans: {final['floor_tvd']:.3f}; "
+          f"pooled over all plans {final['pooled_tvd']:.3f}), evaluation return {final['return']:.2f}")
+    return report
+
+
+def plot_tvd(history, cfg: Config, path):
+    """The paper's Figure 3 for one run: mean TVD and evaluation return vs env steps."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    x = [r["env_steps"] for r in history]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3))
+    left.plot(x, [r["mean_tvd"] for r in history], "o-", label="mean TVD (per start state)")
+    left.plot(x, [r["pooled_tvd"] for r in history], "s-", label="pooled over all plans")
+    left.plot(x, [r["floor_tvd"] for r in history], "k--", label="perfect model, same plans")
+    left.set_xlabel("env steps"), left.set_ylabel("TVD"), left.set_ylim(0, 1), left.legend(fontsize=7)
+    right.plot(x, [r["return"] for r in history], "o-")
+    right.set_xlabel("env steps"), right.set_ylabel("evaluation return"), right.set_ylim(-0.05, 1.05)
+    fig.suptitle(f"teleporter, translation gradients {'detached' if cfg.detach_translator else 'on'}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv=None):
     cfg = parse_config(argv)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     env = envs.make_env(cfg.env, cfg.layout_seed)
-    narrate = narrators.narrate_babyai
+    narrate = NARRATORS[cfg.env][0]
     goal_obj = None
     if cfg.goal:  # refuse a goal the narrator can never say before anything is trained or written
         offered = narrators.babyai_goals(env.objects())
@@ -1301,8 +1550,14 @@ def main(argv=None):
     if cfg.world_model and not os.path.isfile(cfg.world_model):
         print(f"error: --world-model {cfg.world_model!r} is not a file", file=sys.stderr)
         return 2
-    run_dir = cfg.run_dir or os.path.join("runs", f"{cfg.env}-layout{cfg.layout_seed}")
+    if cfg.env == "teleport":
+        run_dir = cfg.run_dir or os.path.join("runs", f"teleport{'-detached' * cfg.detach_translator}-seed{cfg.seed}")
+    else:
+        run_dir = cfg.run_dir or os.path.join("runs", f"{cfg.env}-layout{cfg.layout_seed}")
     try:
+        if cfg.env == "teleport":
+            online_phase(cfg, env, run_dir, rng)
+            return 0
         wm, cfg, wm_path = world_model_phase(cfg, env, narrate, run_dir, rng)
     except CheckpointMismatch as e:
         print(f"error: {e}", file=sys.stderr)

@@ -267,7 +267,7 @@ def test_detached_translator_sends_no_gradient_into_the_rssm():
         windows = S.cut_windows(chunk["is_first"], cfg.window, rng)
         tokens = torch.as_tensor(S.narrate_windows(narrate_babyai, wm.vocab, chunk["narrator_state"], windows,
                                                    cfg.max_tokens))
-        _, metrics = S.world_model_loss(wm, S.to_torch(chunk, "cpu"), windows, tokens)
+        _, metrics, _ = S.world_model_loss(wm, S.to_torch(chunk, "cpu"), windows, tokens)
         metrics["loss/trans"].backward()
         grad = wm.rssm.gru.linear.weight.grad
         assert (grad is None or grad.abs().sum() == 0) == detach
@@ -398,15 +398,12 @@ def test_extrinsic_reward_head_learns_the_true_goal_test():
     for ep in S.explore(env, 300, np.random.default_rng(0)):
         replay.add_episode(ep)
     obs, info = env.reset()  # a scripted visit to the purple box, so the goal holds on some steps
-    ep = {"image": [obs["image"]], "direction": [obs["direction"]], "action": [0], "is_first": [True],
-          "narrator_state": [info["narrator_state"]]}
+    ep = S.start_episode(obs, info)
     for action in [0, 0, 2, 2, 1, 1, 0, 1, 0]:
-        obs, _, _, _, info = env.step(action)
-        for k, v in (("image", obs["image"]), ("direction", obs["direction"]), ("action", action),
-                     ("is_first", False), ("narrator_state", info["narrator_state"])):
-            ep[k].append(v)
+        obs, reward, terminated, _, info = env.step(action)
+        S.record_step(ep, obs, action, reward, terminated, info)
     for _ in range(20):
-        replay.add_episode({k: np.asarray(v) for k, v in ep.items()})
+        replay.add_episode(S.finish_episode(ep))
     torch.manual_seed(1)
     head, rate = S.train_extrinsic_reward(wm, replay.flat, ("purple", "box"), cfg, np.random.default_rng(0),
                                           updates=1500, batch=256)
