@@ -1096,8 +1096,9 @@ def evaluate_plans(env, wm, actor, narrate, cfg: Config, plan_end, real_end=None
         done = False
         while not done:
             feats, actions = imagine(wm, actor, f.h, f.z, cfg.plan_len, greedy=True)  # (1, P+1, F), (1, P)
-            said = wm.vocab.decode(wm.translator.greedy(feats, torch.tensor([feats.shape[1]]), cfg.max_tokens)[0])
             end = plan_end(feats)
+            feats = feats[:, :end + 1]  # the plan, up to where the model predicts its episode ends
+            said = wm.vocab.decode(wm.translator.greedy(feats, torch.tensor([end + 1]), cfg.max_tokens)[0])
             states = [info["narrator_state"]]
             for action in actions[0, :end].tolist():
                 obs, _, terminated, truncated, info = env.step(action)
@@ -1154,12 +1155,22 @@ def perfect_readings(readings, rng):
     return [[(name, draw(name)) for name, _ in r] for r in readings if r is not None]
 
 
+def plan_lengths(wm, feats):
+    """Latent states of each imagined plan up to and including the first that the continue head calls
+    terminal (all of them if none): feats (n, P+1, F) -> (n,)."""
+    terminal = torch.sigmoid(wm.cont(feats[:, 1:])).squeeze(-1) < 0.5  # (n, P)
+    first = terminal.float().argmax(1) + 2  # (n,): s_0 .. the terminal state
+    return torch.where(terminal.any(1), first, torch.full_like(first, feats.shape[1]))
+
+
 @torch.no_grad()
 def evaluate_tvd(env, wm, actor, cfg: Config, rng):
     """The stochastic evaluation (supplementary Algorithm 2) and the evaluation return, on the same episodes.
 
     From each start state of an episode, draw ``tvd_plans`` plans of ``plan_len`` steps with sampled
-    latents and the policy's sampled actions, translate them, read back where each teleporter led; TVD per
+    latents and the policy's sampled actions, each cut where the model predicts its episode ends (what an
+    imagined rollout holds after a terminal state was never trained on: the replay starts a new episode
+    there), translate them, read back where each teleporter led; TVD per
     teleporter against the truth, averaged over the teleporters the plans use; then the agent moves on by
     executing its policy for ``plan_len`` steps. Averaged over all start states of ``tvd_episodes`` episodes.
     Also: the TVD of the counts pooled over all plans, and the floor of both for a perfect model.
@@ -1173,7 +1184,7 @@ def evaluate_tvd(env, wm, actor, cfg: Config, rng):
         while not done:
             h, z = f.h.expand(n, -1), wm.rssm.sample(f.post.expand(n, -1, -1))  # (n, D), (n, S*K)
             feats, _ = imagine(wm, actor, h, z, cfg.plan_len)  # (n, P+1, F)
-            ids = wm.translator.greedy(feats, torch.full((n,), feats.shape[1]), cfg.max_tokens)  # (n, N')
+            ids = wm.translator.greedy(feats, plan_lengths(wm, feats), cfg.max_tokens)  # (n, N')
             sentences = [wm.vocab.decode(row) for row in ids]
             readings = [narrators.read_teleports(s) for s in sentences]
             tvd = tvd_of_readings(readings)
@@ -1192,12 +1203,9 @@ def evaluate_tvd(env, wm, actor, cfg: Config, rng):
                     break
         returns.append(ret)
     pooled = tvd_of_readings(readings_all)
-    nan = float("nan")
-    return {"mean_tvd": float(np.mean(per_start)) if per_start else nan,
-            "floor_tvd": float(np.mean(floor)) if floor else nan,
-            "pooled_tvd": float(np.mean(list(pooled.values()))) if pooled else nan,
-            "pooled_floor_tvd": float(np.mean(list(tvd_of_readings(perfect_readings(readings_all, rng)).values())))
-            if pooled else nan,
+    mean = lambda values: float(np.mean(list(values))) if len(values) else None  # None: no teleporter used
+    return {"mean_tvd": mean(per_start), "floor_tvd": mean(floor), "pooled_tvd": mean(pooled.values()),
+            "pooled_floor_tvd": mean(tvd_of_readings(perfect_readings(readings_all, rng)).values()),
             "pooled_per_teleporter": pooled, "start_states": len(per_start),
             "unreadable": sum(r is None for r in readings_all) / max(1, len(readings_all)),
             "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
@@ -1413,13 +1421,10 @@ def plot_success(history, cfg: Config, path):
 
 # --- Online training on the stochastic teleporter (Algorithm 1 with acting; research questions 2, 3) ---------
 
-def plan_end_from_cont(wm, cfg: Config):
-    """Where the world model predicts that a plan's episode ends: the first state whose continue head says
-    terminal (the number of steps up to it), else ``plan_len``."""
-    def plan_end(feats):
-        terminal = torch.sigmoid(wm.cont(feats[0, 1:])).squeeze(-1) < 0.5  # (P,)
-        return int(terminal.float().argmax()) + 1 if bool(terminal.any()) else cfg.plan_len
-    return plan_end
+def plan_end_from_cont(wm):
+    """Where the world model predicts that a plan's episode ends: the steps up to the first state its
+    continue head calls terminal, else the whole plan."""
+    return lambda feats: int(plan_lengths(wm, feats)[0]) - 1
 
 
 def online_phase(cfg: Config, env, run_dir, rng):
@@ -1483,7 +1488,7 @@ def online_phase(cfg: Config, env, run_dir, rng):
                    **{k: v for k, v in result.items() if k != "examples"}}
             history.append(row)
             log.write(json.dumps(row) + "\n"), log.flush()
-            bar.set_postfix(tvd=f"{row['mean_tvd']:.3f}", ret=f"{row['return']:.2f}")
+            bar.set_postfix(tvd=row["mean_tvd"] and round(row["mean_tvd"], 3), ret=f"{row['return']:.2f}")
     bar.close(), log.close()
     plot_tvd(history, cfg, os.path.join(run_dir, "tvd.png"))
     ckpt = {"settings": world_model_settings(cfg, ONLINE_KEYS), "state_dict": wm.state_dict(),
@@ -1497,7 +1502,7 @@ def online_phase(cfg: Config, env, run_dir, rng):
 def final_report(cfg: Config, env, wm, actor, run_dir, rng, history=None):
     """The last TVD evaluation (rerun when a saved run is reused), the plan-translation BLEU-4, the summary."""
     final = history[-1] if history else evaluate_tvd(env, wm, actor, cfg, rng)
-    plans = evaluate_plans(env, wm, actor, NARRATORS[cfg.env][0], cfg, plan_end=plan_end_from_cont(wm, cfg),
+    plans = evaluate_plans(env, wm, actor, NARRATORS[cfg.env][0], cfg, plan_end=plan_end_from_cont(wm),
                            episodes=3)
     report = {**{k: v for k, v in final.items() if k != "examples"},
               "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plans}
@@ -1508,8 +1513,12 @@ def final_report(cfg: Config, env, wm, actor, run_dir, rng, history=None):
         print(f"  [{p['steps']:2d} steps] {p['plan']}\n             -> {p['narration']}   (BLEU-4 {p['bleu4']:.2f})")
     print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (informative: outcomes are random); report.json, "
           f"metrics.jsonl and tvd.png in {run_dir}")
-    print(f"final mean TVD {final['mean_tvd']:.3f} (a perfect model with as many plans: {final['floor_tvd']:.3f}; "
-          f"pooled over all plans {final['pooled_tvd']:.3f}), evaluation return {final['return']:.2f}")
+    if final["mean_tvd"] is None:
+        print(f"final mean TVD: none (no plan used a teleporter), evaluation return {final['return']:.2f}")
+    else:
+        print(f"final mean TVD {final['mean_tvd']:.3f} (a perfect model with as many plans: "
+              f"{final['floor_tvd']:.3f}; pooled over all plans {final['pooled_tvd']:.3f}), "
+              f"evaluation return {final['return']:.2f}")
     return report
 
 
@@ -1520,9 +1529,10 @@ def plot_tvd(history, cfg: Config, path):
     import matplotlib.pyplot as plt
     x = [r["env_steps"] for r in history]
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3))
-    left.plot(x, [r["mean_tvd"] for r in history], "o-", label="mean TVD (per start state)")
-    left.plot(x, [r["pooled_tvd"] for r in history], "s-", label="pooled over all plans")
-    left.plot(x, [r["floor_tvd"] for r in history], "k--", label="perfect model, same plans")
+    for key, style, label in (("mean_tvd", "o-", "mean TVD (per start state)"),
+                              ("pooled_tvd", "s-", "pooled over all plans"),
+                              ("floor_tvd", "k--", "perfect model, same plans")):
+        left.plot(x, [np.nan if r[key] is None else r[key] for r in history], style, label=label)
     left.set_xlabel("env steps"), left.set_ylabel("TVD"), left.set_ylim(0, 1), left.legend(fontsize=7)
     right.plot(x, [r["return"] for r in history], "o-")
     right.set_xlabel("env steps"), right.set_ylabel("evaluation return"), right.set_ylim(-0.05, 1.05)

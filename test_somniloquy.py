@@ -311,8 +311,11 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
 
 
 @pytest.mark.parametrize("args", [["--env", "atari"], ["--updates", "0"], ["--d-model", "30", "--heads", "4"],
-                                  ["--explore-steps", "abc"]])
+                                  ["--explore-steps", "abc"], ["--env", "teleport", "--goal", "go to the blue ball"],
+                                  ["--env", "teleport", "--tvd-plans", "0"],
+                                  ["--world-model", "test_somniloquy.py"]])
 def test_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
+    args = [os.path.abspath(a) if a.endswith(".py") else a for a in args]  # a file that is no checkpoint
     result = run_cli(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr and "error" in result.stderr
     assert not os.path.exists(tmp_path / "run")
@@ -574,3 +577,74 @@ def test_plan_evaluation_stops_where_the_model_or_the_episode_ends():
     real = S.evaluate_plans(env, wm, actor, narrate_babyai, cfg, plan_end=lambda feats: cfg.plan_len,
                             real_end=lambda info: next(steps) == 20)
     assert [p["steps"] for p in real] == [15, 5]  # the real episode ends at its 20th step
+
+
+TINY_TELEPORT = ["--env", "teleport", "--env-steps", "600", "--prefill", "200", "--train-every", "8",
+                 "--tvd-every", "300", "--tvd-episodes", "2", "--tvd-plans", "4", "--log-every", "10",
+                 "--max-tokens", "40"]
+
+
+def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoints(tmp_path):
+    run_dir = str(tmp_path / "tp")
+    first = run_cli(*TINY, *TINY_TELEPORT, "--run-dir", run_dir, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    last = first.stdout.strip().splitlines()[-1]
+    assert last.startswith("final mean TVD") and "evaluation return" in last
+    for name in ("somniloquy.pt", "metrics.jsonl", "tvd.png", "report.json"):
+        assert os.path.exists(os.path.join(run_dir, name))
+    rows = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
+    evals = [r for r in rows if "mean_tvd" in r]
+    train = [r for r in rows if "loss/trans" in r]
+    assert [r["env_steps"] for r in evals] == [300, 600]
+    assert [r["updates"] for r in train] == [10, 20, 30, 40, 50]  # (600 - 200) / 8 updates, one line per 10
+    assert all(0 <= r["return"] <= 1 for r in evals)
+    again = run_cli(*TINY, *TINY_TELEPORT, "--run-dir", run_dir, cwd=tmp_path)
+    assert again.returncode == 0 and "reusing the trained run" in again.stdout, again.stderr
+    babyai = run_cli(*TINY, "--run-dir", str(tmp_path / "bb"), cwd=tmp_path)
+    assert babyai.returncode == 0, babyai.stderr
+    for args in (["--env", "teleport", "--world-model", str(tmp_path / "bb" / "world_model.pt")],
+                 ["--world-model", os.path.join(run_dir, "somniloquy.pt"), "--goal", "go to the blue ball"]):
+        refused = run_cli(*TINY, *args, cwd=tmp_path)
+        assert refused.returncode == 2 and "--env" in refused.stderr and "Traceback" not in refused.stderr
+
+
+def test_teleporter_terminates_only_at_the_goal_and_the_replay_says_so():
+    env = envs.make_env("teleport")
+    env.reset(seed=0)
+    u = env.env.unwrapped
+    u.agent_pos, u.agent_dir = (7, 1), 0  # beside the goal, facing it
+    obs, reward, terminated, truncated, info = env.step(2)
+    assert terminated and not truncated and reward > 0.5
+    episodes = S.explore(env, 1200, np.random.default_rng(0))
+    for ep in episodes:
+        assert (ep["is_terminal"] == (ep["reward"] > 0)).all()  # a terminal step is exactly a goal step
+        if len(ep["is_first"]) == env.max_steps + 1:  # a time-out is not a terminal
+            assert not ep["is_terminal"].any()
+
+
+def test_perfect_readings_have_a_small_tvd_that_shrinks_with_more_plans():
+    rng = np.random.default_rng(0)
+    few = [S.tvd_of_readings(S.perfect_readings([[("blue", "x")]] * 30, rng))["blue"] for _ in range(200)]
+    many = S.tvd_of_readings(S.perfect_readings([[("blue", "x")]] * 3000, rng))["blue"]
+    assert 0.05 < np.mean(few) < 0.15 and many < 0.03  # 30 plans leave a floor of about 0.1 for 1/3-1/3-1/3
+    assert S.perfect_readings([None, [("green", "x")]], rng)[0][0][0] == "green"  # unreadable ones dropped
+
+
+def test_continue_target_comes_from_terminals_in_the_world_model_loss():
+    torch.manual_seed(0)
+    cfg = tiny_config("--env", "teleport", "--max-tokens", "40")
+    env = envs.make_env("teleport")
+    wm = S.make_world_model(env, cfg)
+    chunk = S.Replay()
+    for ep in S.explore(env, 200, np.random.default_rng(0)):
+        chunk.add_episode(ep)
+    batch = chunk.sample(2, 16, np.random.default_rng(0))
+    windows = S.cut_windows(batch["is_first"], cfg.window, np.random.default_rng(0))
+    tokens = torch.as_tensor(S.narrate_windows(narrators.narrate_teleport, wm.vocab, batch["narrator_state"],
+                                               windows, cfg.max_tokens))
+    losses = []
+    for terminal in (False, True):
+        batch["is_terminal"] = np.full_like(batch["is_terminal"], terminal)
+        torch.manual_seed(1)
+        losses.append(float(S.world_model_loss(wm, S.to_torch(batch, "cpu"), windows, tokens)[1]["loss/pred"].detach()))
+    assert losses[0] != losses[1]  # the continue head's target moved with is_terminal

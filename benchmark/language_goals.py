@@ -3,7 +3,8 @@
 On one shared, frozen world model, trains a fresh policy for each of the paper's four goals with each of the
 three reward methods (translation, naive, extrinsic), 500 updates each, with the command a user would run:
     python somniloquy.py --world-model WM --goal GOAL --reward METHOD
-and collects real success, the first update with 10/10 real successes, plan-translation BLEU-4, wall time.
+and collects real success, the first update with 10/10 real successes, plan-translation BLEU-4 (the
+plan evaluator stops where the mission ends at the goal, or where the model predicts so), wall time.
 Then times one batched greedy decode of the 64 x 31 prefixes of imagined plans.
 
 Writes benchmark/results/language_goals.{json,md,png}. Run from the repository root after
