@@ -171,8 +171,9 @@ def parse_config(argv=None) -> Config:
         parser.error(f"--explore-steps ({cfg.explore_steps}) must be at least --seq-len ({cfg.seq_len})")
     if cfg.env == "teleport" and cfg.goal:
         parser.error("--goal is for --env babyai; the teleporter trains on its task reward")
-    if cfg.env == "teleport" and cfg.prefill < cfg.seq_len:
-        parser.error(f"--prefill ({cfg.prefill}) must be at least --seq-len ({cfg.seq_len})")
+    if cfg.env == "teleport" and not cfg.seq_len <= cfg.prefill < cfg.env_steps:
+        parser.error(f"--prefill ({cfg.prefill}) must be at least --seq-len ({cfg.seq_len}) and below "
+                     f"--env-steps ({cfg.env_steps})")
     if cfg.horizon + 1 > cfg.window or cfg.plan_len + 1 > cfg.window:
         parser.error(f"--horizon and --plan-len must be below --window ({cfg.window}): the translator reads "
                      "at most --window latent states")
@@ -1087,7 +1088,10 @@ def evaluate_plans(env, wm, actor, narrate, cfg: Config, plan_end, real_end=None
     As in the paper, this repeats "until either the episode actually terminates, or the world model predicts
     the episode terminates": ``plan_end(feats)`` is the step of the plan at which the model predicts the
     end (``plan_len`` if it does not), ``real_end(info)`` ends the real episode beyond the env's own flags
-    (a BabyAI mission ends at its goal). The last plan is scored on the translation of the part executed.
+    (a BabyAI mission ends at its goal). A plan's score compares its translation (up to the predicted
+    end) with the narration of its execution, as the paper does; ``bleu4_executed`` scores instead the
+    translation of only the steps executed, which also counts a plan whose episode ended a step before
+    the model expected as wrong.
     """
     plans, f = [], PosteriorFilter(wm)
     for _ in range(episodes):
@@ -1112,8 +1116,9 @@ def evaluate_plans(env, wm, actor, narrate, cfg: Config, plan_end, real_end=None
             scored = said if n == feats.shape[1] else wm.vocab.decode(
                 wm.translator.greedy(feats[:, :n], torch.tensor([n]), cfg.max_tokens)[0])
             narration = narrate(np.array(states))
-            plans.append({"steps": n - 1, "plan": said, "translation": scored, "narration": narration,
-                          "bleu4": sentence_bleu4(scored, narration)})
+            plans.append({"steps": n - 1, "plan": said, "narration": narration,
+                          "bleu4": sentence_bleu4(said, narration), "translation_executed": scored,
+                          "bleu4_executed": sentence_bleu4(scored, narration)})
     return plans
 
 
@@ -1389,7 +1394,8 @@ def policy_phase(wm, cfg: Config, env, narrate, goal_obj, wm_path, rng):
     report = {"goal": cfg.goal, "reward": cfg.reward, "real_success": real, "episodes": cfg.eval_episodes,
               "first_full_success_update": next((r["update"] for r in history
                                                  if r.get("real_success") == cfg.eval_episodes), None),
-              "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plans,
+              "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])),
+              "plan_bleu4_executed": float(np.mean([p["bleu4_executed"] for p in plans])), "plans": plans,
               "policy_s": round(time.time() - start, 1)}
     torch.save({"settings": dataclasses.asdict(cfg), "actor": ac.actor.state_dict(),
                 "critic": ac.critic.state_dict()}, os.path.join(out_dir, "policy.pt"))
@@ -1398,7 +1404,8 @@ def policy_phase(wm, cfg: Config, env, narrate, goal_obj, wm_path, rng):
     print("the agent's plan, said before acting  ->  what then happened:")
     for p in plans:
         print(f"  [{p['steps']:2d} steps] {p['plan']}\n             -> {p['narration']}   (BLEU-4 {p['bleu4']:.2f})")
-    print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f}; policy, metrics and success.png in {out_dir}")
+    print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (of only the steps executed: "
+          f"{report['plan_bleu4_executed']:.2f}); policy, metrics and success.png in {out_dir}")
     print(f"real success {real}/{cfg.eval_episodes}")
     return report
 
@@ -1505,7 +1512,8 @@ def final_report(cfg: Config, env, wm, actor, run_dir, rng, history=None):
     plans = evaluate_plans(env, wm, actor, NARRATORS[cfg.env][0], cfg, plan_end=plan_end_from_cont(wm),
                            episodes=3)
     report = {**{k: v for k, v in final.items() if k != "examples"},
-              "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plans}
+              "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])),
+              "plan_bleu4_executed": float(np.mean([p["bleu4_executed"] for p in plans])), "plans": plans}
     with open(os.path.join(run_dir, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
     print("the agent's plan, said before acting  ->  what then happened (stochastic: they may differ):")

@@ -313,6 +313,7 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
 @pytest.mark.parametrize("args", [["--env", "atari"], ["--updates", "0"], ["--d-model", "30", "--heads", "4"],
                                   ["--explore-steps", "abc"], ["--env", "teleport", "--goal", "go to the blue ball"],
                                   ["--env", "teleport", "--tvd-plans", "0"],
+                                  ["--env", "teleport", "--env-steps", "1000", "--prefill", "2000"],
                                   ["--world-model", "test_somniloquy.py"]])
 def test_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
     args = [os.path.abspath(a) if a.endswith(".py") else a for a in args]  # a file that is no checkpoint

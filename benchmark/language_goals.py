@@ -43,7 +43,8 @@ def run_policy(wm_path, goal, method):
     rows = [json.loads(line) for line in open(os.path.join(out_dir, "policy_metrics.jsonl"))]
     return {"goal": goal, "method": method, "wall_s": round(wall, 1), "real_success": report["real_success"],
             "first_full_success_update": report["first_full_success_update"],
-            "plan_bleu4": round(report["plan_bleu4"], 3), "plans": report["plans"],
+            "plan_bleu4": round(report["plan_bleu4"], 3),
+            "plan_bleu4_executed": round(report["plan_bleu4_executed"], 3), "plans": report["plans"],
             "modelled": [r["modelled_success"] for r in rows],
             "real": [(r["update"], r["real_success"]) for r in rows if "real_success" in r]}
 
@@ -111,13 +112,15 @@ def main():
     plot(results, os.path.join(OUT, "language_goals.png"))
     lines = [f"# Research question 4 on BabyAI GoToLocal, layout 100 ({machine})", "",
              "Real success after 500 policy updates (10 real episodes, step limit 31), the first update with "
-             "10/10, plan-translation BLEU-4 of the trained policy, and the wall time of the command "
+             "10/10, plan-translation BLEU-4 of the trained policy (translation of the plan up to the model's "
+             "predicted end vs narration of its execution; and the stricter score of the translation of only "
+             "the steps executed before the mission ended), and the wall time of the command "
              "(500 policy updates + evaluations, world model reused).", "",
-             "| goal | reward | real success | first 10/10 at update | plan BLEU-4 | wall time |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             "| goal | reward | real success | first 10/10 at update | plan BLEU-4 | BLEU-4, executed steps only "
+             "| wall time |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         lines.append(f"| {r['goal']} | {r['method']} | {r['real_success']}/10 | {r['first_full_success_update']} "
-                     f"| {r['plan_bleu4']:.2f} | {r['wall_s']:.0f} s |")
+                     f"| {r['plan_bleu4']:.2f} | {r['plan_bleu4_executed']:.2f} | {r['wall_s']:.0f} s |")
     lines += ["", f"- one batched greedy decode of {speed['prefixes']} prefixes (64 plans x 31, a fresh policy's "
               f"plans, {speed['tokens_decoded']} decoding steps): {speed['decode_s_median']} s",
               f"- peak memory of a policy run: {round(peak_mb)} MB", "", "![curves](language_goals.png)"]
