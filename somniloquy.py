@@ -7,10 +7,13 @@ the same update as the world model, and its loss may shape the latents (option (
 (option (b), ``--detach-translator``). The same translator turns a language goal into a reward: a latent
 state is rewarded when the translation of the plan up to it first contains the goal (Section 5), so a
 policy can be trained inside the frozen world model with no reward from the environment (Algorithm 2).
+On the stochastic teleporter the whole agent is trained online on the task reward, and the translations of
+sampled plans are compared with the true teleporter probabilities (research questions 2 and 3).
 
 Run:
     python somniloquy.py --env babyai                               # 50K random steps -> world model
     python somniloquy.py --env babyai --goal "go to the blue ball"  # ... then a policy for the goal
+    python somniloquy.py --env teleport                             # online training, TVD of sampled plans
 
 Shape letters used in comments:
     B batch of sequences    T time steps of a replayed chunk   S stochastic groups   K classes per group
@@ -25,10 +28,11 @@ Contents (top to bottom, leaves before what uses them):
     3. Networks: MLP, grid encoder/decoder, LayerNorm GRU, RSSM, heads, actor, translator (Section 4)
     4. Replay buffer and translation windows (Algorithm 1, lines 7, 10, 14)
     5. World-model + translator training (Algorithm 1, lines 9-20)
-    6. Language goal -> reward, and the actor-critic trained in imagination (Section 5, Algorithm 2)
+    6. Language goal -> reward, and the actor-critic trained in imagination (Section 5, Algorithm 2), also
+       from replayed posterior states on the learned reward (online DreamerV3)
     7. Evaluators: held-out windows, real-env success, plan translation vs execution (suppl. Algorithm 1),
-       the TVD of teleport outcomes read from translations (suppl. Algorithm 2)
-    8. Exploration, checkpoints, the two phases, main()
+       the TVD of teleport outcomes read from translations of sampled plans (suppl. Algorithm 2)
+    8. Exploration, checkpoints, the two BabyAI phases, online training on the teleporter, main()
 """
 
 import argparse
@@ -1218,7 +1222,7 @@ def evaluate_tvd(env, wm, actor, cfg: Config, rng):
 
 
 # =========================================================================================================
-# 8. Exploration, checkpoints, the two phases of Section 6.1.2, main()
+# 8. Exploration, checkpoints, the two phases of Section 6.1.2, online training (Algorithm 1), main()
 # =========================================================================================================
 
 def start_episode(obs, info):
@@ -1491,8 +1495,7 @@ def online_phase(cfg: Config, env, run_dir, rng):
             wm.eval()  # no translator dropout while evaluating
             result = evaluate_tvd(env, wm, ac.actor, cfg, rng)
             wm.train()
-            row = {"env_steps": step, "updates": updates, "time_s": round(time.time() - start, 1),
-                   **{k: v for k, v in result.items() if k != "examples"}}
+            row = {"env_steps": step, "updates": updates, "time_s": round(time.time() - start, 1), **result}
             history.append(row)
             log.write(json.dumps(row) + "\n"), log.flush()
             bar.set_postfix(tvd=row["mean_tvd"] and round(row["mean_tvd"], 3), ret=f"{row['return']:.2f}")
@@ -1511,8 +1514,7 @@ def final_report(cfg: Config, env, wm, actor, run_dir, rng, history=None):
     final = history[-1] if history else evaluate_tvd(env, wm, actor, cfg, rng)
     plans = evaluate_plans(env, wm, actor, NARRATORS[cfg.env][0], cfg, plan_end=plan_end_from_cont(wm),
                            episodes=3)
-    report = {**{k: v for k, v in final.items() if k != "examples"},
-              "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])),
+    report = {**final, "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])),
               "plan_bleu4_executed": float(np.mean([p["bleu4_executed"] for p in plans])), "plans": plans}
     with open(os.path.join(run_dir, "report.json"), "w") as f:
         json.dump(report, f, indent=2)

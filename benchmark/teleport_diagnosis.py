@@ -1,0 +1,111 @@
+"""Where does the TVD come from: the world model's dynamics, or the translator? (paper Section 6.3.2 leaves
+this open: "whether this is due to the world model being incorrect or the translation being incorrect").
+
+For a trained teleporter run, from the start state, draws many plans with sampled latents (as the TVD
+evaluator does) and reads where the blue teleporter sent the agent twice:
+  - the world model's own reading: the observation decoder's likelihood of each of the blue teleporter's
+    three true landing views (agent entering from below, facing north), taken at the best-matching step
+    of the first 8 imagined states; the most likely landing is the model's destination;
+  - the translator's reading: the destination its sentence names.
+TVD of each against the true 1/3-1/3-1/3, and how often the two readings agree.
+
+Writes benchmark/results/teleport_diagnosis.{json,md}. Run from the repository root after
+benchmark/teleport.py:
+    python benchmark/teleport_diagnosis.py [RUN_DIR ...] [--plans 600]
+"""
+
+import argparse
+import collections
+import glob
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import envs  # noqa: E402
+import narrators  # noqa: E402
+import somniloquy as S  # noqa: E402
+
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def landing_views(env):
+    """The observation right after the blue teleporter sends the agent to each destination region."""
+    views = {}
+    for seed in range(100):
+        env.reset(seed=seed)
+        u = env.env.unwrapped
+        u.agent_pos, u.agent_dir = (2, 8), 3  # below the blue teleporter, facing it
+        obs, _, _, _, info = env.step(2)
+        views[narrators.REGION_OF[tuple(info["narrator_state"][:2])]] = obs
+        if len(views) == len(envs.TELEPORTERS["blue"][2]):
+            return views
+    raise RuntimeError("the blue teleporter did not reach all its destinations in 100 seeds")
+
+
+def tvd(counts, names):
+    total = sum(counts.values())
+    outcomes = set(counts) | set(names)
+    return 0.5 * sum(abs(counts.get(o, 0) / total - (1 / len(names) if o in names else 0.0)) for o in outcomes)
+
+
+@torch.no_grad()
+def diagnose(run_dir, plans):
+    env = envs.make_env("teleport")
+    path = os.path.join(run_dir, "somniloquy.pt")
+    wm, ckpt, cfg = S.load_world_model(path, S.parse_config(["--env", "teleport"]), env, adopt=True,
+                                       keys=S.ONLINE_KEYS)
+    wm.eval().requires_grad_(False)
+    actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
+    actor.load_state_dict(ckpt["actor"])
+    views = landing_views(env)
+    names = list(views)
+    torch.manual_seed(0)
+    f = S.PosteriorFilter(wm).reset(env.reset()[0])
+    h, z = f.h.expand(plans, -1), wm.rssm.sample(f.post.expand(plans, -1, -1))
+    feats, _ = S.imagine(wm, actor, h, z, cfg.plan_len)  # (n, P+1, F)
+    sentences = [wm.vocab.decode(r) for r in wm.translator.greedy(feats, S.plan_lengths(wm, feats), cfg.max_tokens)]
+    L = feats.shape[1]
+    nll = torch.stack([wm.decoder.nll(feats, {"image": torch.as_tensor(v["image"])[None, None].expand(plans, L, 7, 7, 3),
+                                              "direction": torch.full((plans, L), v["direction"])})[:, :8]
+                       for v in views.values()], -1)  # (n, 8, 3): each landing view's NLL at each step
+    model = [names[i] for i in (nll.flatten(1).argmin(1) % len(names)).tolist()]
+    said = []
+    for s in sentences:
+        uses = narrators.read_teleports(s)
+        said.append(next((region for name, region in uses if name == "blue"), "no blue use") if uses is not None
+                    else "unreadable")
+    model_counts, said_counts = collections.Counter(model), collections.Counter(said)
+    return {"run_dir": run_dir, "plans": plans, "world_model": dict(model_counts), "translator": dict(said_counts),
+            "tvd_world_model": round(tvd(model_counts, names), 3), "tvd_translator": round(tvd(said_counts, names), 3),
+            "agreement": round(float(np.mean([m == s for m, s in zip(model, said)])), 3)}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dirs", nargs="*", help="default: every run of benchmark/teleport.py")
+    parser.add_argument("--plans", type=int, default=600)
+    args = parser.parse_args()
+    run_dirs = args.run_dirs or sorted(glob.glob(os.path.join("runs", "benchmark-teleport", "*")))
+    run_dirs = [d for d in run_dirs if os.path.isfile(os.path.join(d, "somniloquy.pt"))]
+    if not run_dirs:
+        parser.error("no trained run found: run benchmark/teleport.py first, or name run directories")
+    results = [diagnose(d, args.plans) for d in run_dirs]
+    os.makedirs(OUT, exist_ok=True)
+    json.dump(results, open(os.path.join(OUT, "teleport_diagnosis.json"), "w"), indent=2)
+    lines = ["# Blue teleporter from the start state: the world model's landing vs the translator's", "",
+             f"{args.plans} plans with sampled latents per run; truth 1/3 each (green room, middle corridor, "
+             "purple room).", "",
+             "| run | world model (decoder) | TVD | translator | TVD | readings agree |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        lines.append(f"| {os.path.basename(r['run_dir'])} | {r['world_model']} | {r['tvd_world_model']:.3f} | "
+                     f"{r['translator']} | {r['tvd_translator']:.3f} | {r['agreement']:.2f} |")
+    open(os.path.join(OUT, "teleport_diagnosis.md"), "w").write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
