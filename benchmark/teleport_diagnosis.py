@@ -7,7 +7,9 @@ evaluator does) and reads where the blue teleporter sent the agent twice:
     three true landing views (agent entering from below, facing north), taken at the best-matching step
     of the first 8 imagined states; the most likely landing is the model's destination;
   - the translator's reading: the destination its sentence names.
-TVD of each against the true 1/3-1/3-1/3, and how often the two readings agree.
+TVD of each against the true 1/3-1/3-1/3, and how often the two readings agree. Both readers are first
+checked on real uses of the blue teleporter, where the landing is known: the posterior latents of
+(below the teleporter, landed) are read by the decoder and by the translator.
 
 Writes benchmark/results/teleport_diagnosis.{json,md}. Run from the repository root after
 benchmark/teleport.py:
@@ -46,6 +48,30 @@ def landing_views(env):
     raise RuntimeError("the blue teleporter did not reach all its destinations in 100 seeds")
 
 
+@torch.no_grad()
+def readers_on_real_uses(env, wm, views, cfg, uses=60):
+    """Accuracy of the decoder's and the translator's reading of the landing, on posterior latents of
+    real blue-teleporter uses (agent placed below it, facing it, then stepping forward)."""
+    names, hits = list(views), {"world_model": 0, "translator": 0}
+    for seed in range(uses):
+        obs, _ = env.reset(seed=1000 + seed)
+        u = env.env.unwrapped
+        u.agent_pos, u.agent_dir = (2, 8), 3
+        obs = envs.minigrid_obs(u.gen_obs())
+        f = S.PosteriorFilter(wm).reset(obs)
+        feats = [f.feat]
+        obs, _, _, _, info = env.step(2)
+        f.step(obs, 2)
+        feats = torch.cat(feats + [f.feat])[None]  # (1, 2, F)
+        truth = narrators.REGION_OF[tuple(info["narrator_state"][:2])]
+        nll = [float(wm.decoder.nll(feats[:, 1:], {"image": torch.as_tensor(v["image"])[None, None],
+                                                   "direction": torch.tensor([[v["direction"]]])})) for v in views.values()]
+        hits["world_model"] += names[int(np.argmin(nll))] == truth
+        said = narrators.read_teleports(wm.vocab.decode(wm.translator.greedy(feats, torch.tensor([2]), cfg.max_tokens)[0]))
+        hits["translator"] += bool(said) and said[0] == ("blue", truth)
+    return {k: round(v / uses, 3) for k, v in hits.items()}
+
+
 def tvd(counts, names):
     total = sum(counts.values())
     outcomes = set(counts) | set(names)
@@ -79,7 +105,8 @@ def diagnose(run_dir, plans):
         said.append(next((region for name, region in uses if name == "blue"), "no blue use") if uses is not None
                     else "unreadable")
     model_counts, said_counts = collections.Counter(model), collections.Counter(said)
-    return {"run_dir": run_dir, "plans": plans, "world_model": dict(model_counts), "translator": dict(said_counts),
+    return {"run_dir": run_dir, "plans": plans, "real_use_accuracy": readers_on_real_uses(env, wm, views, cfg),
+            "world_model": dict(model_counts), "translator": dict(said_counts),
             "tvd_world_model": round(tvd(model_counts, names), 3), "tvd_translator": round(tvd(said_counts, names), 3),
             "agreement": round(float(np.mean([m == s for m, s in zip(model, said)])), 3)}
 
@@ -99,9 +126,12 @@ def main():
     lines = ["# Blue teleporter from the start state: the world model's landing vs the translator's", "",
              f"{args.plans} plans with sampled latents per run; truth 1/3 each (green room, middle corridor, "
              "purple room).", "",
-             "| run | world model (decoder) | TVD | translator | TVD | readings agree |", "| --- | --- | --- | --- | --- | --- |"]
+             "| run | readers right on 60 real uses: decoder, translator | world model (decoder) | TVD | translator "
+             "| TVD | readings agree |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
-        lines.append(f"| {os.path.basename(r['run_dir'])} | {r['world_model']} | {r['tvd_world_model']:.3f} | "
+        acc = r["real_use_accuracy"]
+        lines.append(f"| {os.path.basename(r['run_dir'])} | {acc['world_model']:.2f}, {acc['translator']:.2f} | "
+                     f"{r['world_model']} | {r['tvd_world_model']:.3f} | "
                      f"{r['translator']} | {r['tvd_translator']:.3f} | {r['agreement']:.2f} |")
     open(os.path.join(OUT, "teleport_diagnosis.md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
