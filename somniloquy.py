@@ -635,24 +635,30 @@ class Replay:
     """Flat arrays of steps in arrival order, filled whole episodes at a time. Step t stores x_t (``image``,
     ``direction``), ``action`` a_{t-1} (the action that led to x_t, 0 at an episode start), ``reward`` r_t
     (received on arriving in x_t), ``is_terminal`` (x_t ends the episode; a time-out does not), ``is_first``
-    and the narrator state s_t (line 7)."""
+    and the narrator state s_t (line 7). The arrays double when full, so adding an episode during online
+    training costs its own length, not a copy of the whole buffer."""
 
     def __init__(self):
-        self.steps, self._flat = {}, None
+        self.data, self.size = {}, 0
 
     def add_episode(self, episode: dict):
+        n = len(episode["is_first"])
         for key, value in episode.items():
-            self.steps.setdefault(key, []).append(value)
-        self._flat = None
+            value, buf = np.asarray(value), self.data.get(key)
+            if buf is None or len(buf) < self.size + n:
+                grown = np.empty((max(2 * (self.size + n), 1024),) + value.shape[1:], value.dtype)
+                if buf is not None:
+                    grown[:self.size] = buf[:self.size]
+                self.data[key] = buf = grown
+            buf[self.size:self.size + n] = value
+        self.size += n
 
     @property
     def flat(self):
-        if self._flat is None:
-            self._flat = {k: np.concatenate(v) for k, v in self.steps.items()}
-        return self._flat
+        return {k: v[:self.size] for k, v in self.data.items()}  # views, no copy
 
     def __len__(self):
-        return sum(map(len, self.steps.get("is_first", [])))
+        return self.size
 
     def sample(self, batch, length, rng):
         """Uniform chunks (B, T); the first step of every chunk is marked is_first (DreamerV3)."""
@@ -1126,6 +1132,13 @@ def evaluate_plans(env, wm, actor, narrate, cfg: Config, plan_end, real_end=None
     return plans
 
 
+def print_plans(plans, note=""):
+    """What evaluate_plans found, one plan per two lines: what the agent said, then what happened."""
+    print(f"the agent's plan, said before acting  ->  what then happened{' ' + note if note else ''}:")
+    for p in plans:
+        print(f"  [{p['steps']:2d} steps] {p['plan']}\n             -> {p['narration']}   (BLEU-4 {p['bleu4']:.2f})")
+
+
 def teleport_tvd(sentences):
     """Per-teleporter total variation distance between where a batch of plan translations says each
     teleporter led and its true probabilities (supplementary Algorithm 2, research question 2).
@@ -1405,9 +1418,7 @@ def policy_phase(wm, cfg: Config, env, narrate, goal_obj, wm_path, rng):
                 "critic": ac.critic.state_dict()}, os.path.join(out_dir, "policy.pt"))
     with open(os.path.join(out_dir, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    print("the agent's plan, said before acting  ->  what then happened:")
-    for p in plans:
-        print(f"  [{p['steps']:2d} steps] {p['plan']}\n             -> {p['narration']}   (BLEU-4 {p['bleu4']:.2f})")
+    print_plans(plans)
     print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (of only the steps executed: "
           f"{report['plan_bleu4_executed']:.2f}); policy, metrics and success.png in {out_dir}")
     print(f"real success {real}/{cfg.eval_episodes}")
@@ -1518,9 +1529,7 @@ def final_report(cfg: Config, env, wm, actor, run_dir, rng, history=None):
               "plan_bleu4_executed": float(np.mean([p["bleu4_executed"] for p in plans])), "plans": plans}
     with open(os.path.join(run_dir, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    print("the agent's plan, said before acting  ->  what then happened (stochastic: they may differ):")
-    for p in plans[:4]:
-        print(f"  [{p['steps']:2d} steps] {p['plan']}\n             -> {p['narration']}   (BLEU-4 {p['bleu4']:.2f})")
+    print_plans(plans[:4], "(stochastic: they may differ)")
     print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (informative: outcomes are random); report.json, "
           f"metrics.jsonl and tvd.png in {run_dir}")
     if final["mean_tvd"] is None:
