@@ -48,17 +48,26 @@ def landing_views(env):
     raise RuntimeError("the blue teleporter did not reach all its destinations in 100 seeds")
 
 
+def below_blue(env, wm, seed):
+    """Walk from the start (the blue room's corner, facing east) to below the blue teleporter, facing it:
+    forward, turn left, filtering the posterior along, so the latent is one the world model has seen in
+    training. Returns the filter and the observation there."""
+    obs, _ = env.reset(seed=seed)
+    f = S.PosteriorFilter(wm).reset(obs)
+    for action in (2, 0):
+        obs, _, _, _, _ = env.step(action)
+        f.step(obs, action)
+    assert tuple(env.env.unwrapped.agent_pos) == (2, 8) and env.env.unwrapped.agent_dir == 3
+    return f, obs
+
+
 @torch.no_grad()
 def readers_on_real_uses(env, wm, views, cfg, uses=60):
     """Accuracy of the decoder's and the translator's reading of the landing, on posterior latents of
-    real blue-teleporter uses (agent placed below it, facing it, then stepping forward)."""
+    real blue-teleporter uses (start, forward, left, then forward into the teleporter)."""
     names, hits = list(views), {"world_model": 0, "translator": 0}
     for seed in range(uses):
-        obs, _ = env.reset(seed=1000 + seed)
-        u = env.env.unwrapped
-        u.agent_pos, u.agent_dir = (2, 8), 3
-        obs = envs.minigrid_obs(u.gen_obs())
-        f = S.PosteriorFilter(wm).reset(obs)
+        f, _ = below_blue(env, wm, 1000 + seed)
         feats = [f.feat]
         obs, _, _, _, info = env.step(2)
         f.step(obs, 2)
@@ -76,6 +85,39 @@ def tvd(counts, names):
     total = sum(counts.values())
     outcomes = set(counts) | set(names)
     return 0.5 * sum(abs(counts.get(o, 0) / total - (1 / len(names) if o in names else 0.0)) for o in outcomes)
+
+
+@torch.no_grad()
+def one_step_landing(env, wm, views, cfg, plans):
+    """The prior's own landing, one step from a real state: posterior below the blue teleporter facing it,
+    h' after "forward", z' sampled from the prior p(z' | h'), ``plans`` times (each from its own sample of
+    the posterior, as the TVD evaluator's plans are). Returns how many latent groups are random there (mean
+    entropy > 0.3 nats; S independent categoricals can only sample a coherent 3-way landing if one group
+    carries it), the decoder's reading of the samples (the most likely of the three true landing views
+    and of the view before the step)
+    and the translator's reading of the two-step windows (state before, sampled landing)."""
+    names = list(views)
+    f, before = below_blue(env, wm, 5)
+    candidates = {**views, "no teleport": before}  # the prior may also imagine the step did nothing
+    z0 = wm.rssm.sample(f.post.expand(plans, -1, -1))  # (n, S*K)
+    forward = torch.nn.functional.one_hot(torch.full((plans,), 2), wm.actions).float()  # (n, A)
+    h = wm.rssm.step(f.h.expand(plans, -1), z0, forward)  # (n, D)
+    prior = wm.rssm.prior(h)  # (n, S, K)
+    probs = prior.softmax(-1)
+    entropy = -(probs * probs.log()).sum(-1).mean(0)  # (S,)
+    landing = torch.cat([h, wm.rssm.sample(prior)], -1)[:, None]  # (n, 1, F)
+    nll = torch.stack([wm.decoder.nll(landing, {"image": torch.as_tensor(v["image"])[None, None].expand(plans, 1, 7, 7, 3),
+                                                "direction": torch.full((plans, 1), v["direction"])})[:, 0]
+                       for v in candidates.values()], -1)  # (n, 4)
+    decoder = collections.Counter(list(candidates)[i] for i in nll.argmin(-1).tolist())
+    windows = torch.cat([torch.cat([f.h.expand(plans, -1), z0], -1)[:, None], landing], 1)  # (n, 2, F)
+    said = collections.Counter()
+    for row in wm.translator.greedy(windows, torch.full((plans,), 2), cfg.max_tokens):
+        uses = narrators.read_teleports(wm.vocab.decode(row))
+        said[next((r for name, r in uses if name == "blue"), "no blue use") if uses is not None else "unreadable"] += 1
+    return {"random_groups": int((entropy > 0.3).sum()), "groups": wm.rssm.S, "decoder": dict(decoder),
+            "tvd_decoder": round(tvd(decoder, names), 3), "translator": dict(said),
+            "tvd_translator": round(tvd(said, names), 3)}
 
 
 @torch.no_grad()
@@ -108,7 +150,8 @@ def diagnose(run_dir, plans):
     return {"run_dir": run_dir, "plans": plans, "real_use_accuracy": readers_on_real_uses(env, wm, views, cfg),
             "world_model": dict(model_counts), "translator": dict(said_counts),
             "tvd_world_model": round(tvd(model_counts, names), 3), "tvd_translator": round(tvd(said_counts, names), 3),
-            "agreement": round(float(np.mean([m == s for m, s in zip(model, said)])), 3)}
+            "agreement": round(float(np.mean([m == s for m, s in zip(model, said)])), 3),
+            "one_step": one_step_landing(env, wm, views, cfg, plans)}
 
 
 def main():
@@ -133,6 +176,14 @@ def main():
         lines.append(f"| {os.path.basename(r['run_dir'])} | {acc['world_model']:.2f}, {acc['translator']:.2f} | "
                      f"{r['world_model']} | {r['tvd_world_model']:.3f} | "
                      f"{r['translator']} | {r['tvd_translator']:.3f} | {r['agreement']:.2f} |")
+    lines += ["", "One step from a real state below the blue teleporter: the prior's landing sampled "
+              f"{args.plans} times.", "",
+              "| run | random latent groups at the landing | decoder's reading | TVD | translator's reading | TVD |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        o = r["one_step"]
+        lines.append(f"| {os.path.basename(r['run_dir'])} | {o['random_groups']} of {o['groups']} | {o['decoder']} | "
+                     f"{o['tvd_decoder']:.3f} | {o['translator']} | {o['tvd_translator']:.3f} |")
     open(os.path.join(OUT, "teleport_diagnosis.md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
 
