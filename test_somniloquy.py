@@ -122,6 +122,18 @@ def test_replay_chunks_start_with_is_first():
     assert (np.diff(chunk["x"], axis=1) == 1).all()  # consecutive steps
 
 
+
+def test_replay_growing_arrays_keep_every_episode_in_order():
+    replay, rng, episodes = S.Replay(), np.random.default_rng(0), []
+    for _ in range(300):  # past the first capacity (1024 steps) several times
+        n = int(rng.integers(1, 20))
+        ep = {"is_first": np.r_[True, np.zeros(n - 1, bool)], "image": rng.integers(0, 9, (n, 7, 7, 3)).astype(np.uint8)}
+        episodes.append(ep), replay.add_episode(ep)
+    assert len(replay) == sum(len(e["is_first"]) for e in episodes)
+    for key in ("is_first", "image"):
+        expected = np.concatenate([e[key] for e in episodes])
+        assert replay.flat[key].dtype == expected.dtype and (replay.flat[key] == expected).all()
+
 # --- BabyAI environment and narrator ---------------------------------------------------------------------
 
 def test_babyai_fixed_layout_no_reward_no_termination():

@@ -9,7 +9,9 @@ evaluator does) and reads where the blue teleporter sent the agent twice:
   - the translator's reading: the destination its sentence names.
 TVD of each against the true 1/3-1/3-1/3, and how often the two readings agree. Both readers are first
 checked on real uses of the blue teleporter, where the landing is known: the posterior latents of
-(below the teleporter, landed) are read by the decoder and by the translator.
+(below the teleporter, landed) are read by the decoder and by the translator. Last, the prior's landing
+one imagined step from that real state (``one_step_landing``): how many latent groups are random there,
+and both readings of the sampled landings.
 
 Writes benchmark/results/teleport_diagnosis.{json,md}. Run from the repository root after
 benchmark/teleport.py:
