@@ -122,7 +122,6 @@ def test_replay_chunks_start_with_is_first():
     assert (np.diff(chunk["x"], axis=1) == 1).all()  # consecutive steps
 
 
-
 def test_replay_growing_arrays_keep_every_episode_in_order():
     replay, rng, episodes = S.Replay(), np.random.default_rng(0), []
     for _ in range(300):  # past the first capacity (1024 steps) several times
@@ -133,6 +132,7 @@ def test_replay_growing_arrays_keep_every_episode_in_order():
     for key in ("is_first", "image"):
         expected = np.concatenate([e[key] for e in episodes])
         assert replay.flat[key].dtype == expected.dtype and (replay.flat[key] == expected).all()
+
 
 # --- BabyAI environment and narrator ---------------------------------------------------------------------
 
