@@ -50,6 +50,22 @@ def landing_views(env):
     raise RuntimeError("the blue teleporter did not reach all its destinations in 100 seeds")
 
 
+def view_nll(wm, feats, views):
+    """The decoder's NLL of each candidate view at each latent: feats (n, L, F) -> (n, L, V)."""
+    n, L, _ = feats.shape
+    return torch.stack([wm.decoder.nll(feats, {"image": torch.as_tensor(v["image"])[None, None].expand(n, L, 7, 7, 3),
+                                               "direction": torch.full((n, L), int(v["direction"]))})
+                        for v in views.values()], -1)
+
+
+def blue_landing(sentence):
+    """Where a sentence says the blue teleporter led: a region, "no blue use" or "unreadable"."""
+    uses = narrators.read_teleports(sentence)
+    if uses is None:
+        return "unreadable"
+    return next((region for name, region in uses if name == "blue"), "no blue use")
+
+
 def below_blue(env, wm, seed):
     """Walk from the start (the blue room's corner, facing east) to below the blue teleporter, facing it:
     forward, turn left, filtering the posterior along, so the latent is one the world model has seen in
@@ -75,9 +91,8 @@ def readers_on_real_uses(env, wm, views, cfg, uses=60):
         f.step(obs, 2)
         feats = torch.cat(feats + [f.feat])[None]  # (1, 2, F)
         truth = narrators.REGION_OF[tuple(info["narrator_state"][:2])]
-        nll = [float(wm.decoder.nll(feats[:, 1:], {"image": torch.as_tensor(v["image"])[None, None],
-                                                   "direction": torch.tensor([[v["direction"]]])})) for v in views.values()]
-        hits["world_model"] += names[int(np.argmin(nll))] == truth
+        nll = view_nll(wm, feats[:, 1:], views)[0, 0]  # (3,)
+        hits["world_model"] += names[int(nll.argmin())] == truth
         said = narrators.read_teleports(wm.vocab.decode(wm.translator.greedy(feats, torch.tensor([2]), cfg.max_tokens)[0]))
         hits["translator"] += bool(said) and said[0] == ("blue", truth)
     return {k: round(v / uses, 3) for k, v in hits.items()}
@@ -95,9 +110,9 @@ def one_step_landing(env, wm, views, cfg, plans):
     h' after "forward", z' sampled from the prior p(z' | h'), ``plans`` times (each from its own sample of
     the posterior, as the TVD evaluator's plans are). Returns how many latent groups are random there (mean
     entropy > 0.3 nats; S independent categoricals can only sample a coherent 3-way landing if one group
-    carries it), the decoder's reading of the samples (the most likely of the three true landing views
-    and of the view before the step)
-    and the translator's reading of the two-step windows (state before, sampled landing)."""
+    carries it), the decoder's reading of the samples (the most likely of the three true landing views and
+    the view before the step) and the translator's reading of the two-step windows (state before, sampled
+    landing)."""
     names = list(views)
     f, before = below_blue(env, wm, 5)
     candidates = {**views, "no teleport": before}  # the prior may also imagine the step did nothing
@@ -108,15 +123,11 @@ def one_step_landing(env, wm, views, cfg, plans):
     probs = prior.softmax(-1)
     entropy = -(probs * probs.log()).sum(-1).mean(0)  # (S,)
     landing = torch.cat([h, wm.rssm.sample(prior)], -1)[:, None]  # (n, 1, F)
-    nll = torch.stack([wm.decoder.nll(landing, {"image": torch.as_tensor(v["image"])[None, None].expand(plans, 1, 7, 7, 3),
-                                                "direction": torch.full((plans, 1), v["direction"])})[:, 0]
-                       for v in candidates.values()], -1)  # (n, 4)
+    nll = view_nll(wm, landing, candidates)[:, 0]  # (n, 4)
     decoder = collections.Counter(list(candidates)[i] for i in nll.argmin(-1).tolist())
     windows = torch.cat([torch.cat([f.h.expand(plans, -1), z0], -1)[:, None], landing], 1)  # (n, 2, F)
-    said = collections.Counter()
-    for row in wm.translator.greedy(windows, torch.full((plans,), 2), cfg.max_tokens):
-        uses = narrators.read_teleports(wm.vocab.decode(row))
-        said[next((r for name, r in uses if name == "blue"), "no blue use") if uses is not None else "unreadable"] += 1
+    said = collections.Counter(blue_landing(wm.vocab.decode(row))
+                               for row in wm.translator.greedy(windows, torch.full((plans,), 2), cfg.max_tokens))
     return {"random_groups": int((entropy > 0.3).sum()), "groups": wm.rssm.S, "decoder": dict(decoder),
             "tvd_decoder": round(tvd(decoder, names), 3), "translator": dict(said),
             "tvd_translator": round(tvd(said, names), 3)}
@@ -138,16 +149,9 @@ def diagnose(run_dir, plans):
     h, z = f.h.expand(plans, -1), wm.rssm.sample(f.post.expand(plans, -1, -1))
     feats, _ = S.imagine(wm, actor, h, z, cfg.plan_len)  # (n, P+1, F)
     sentences = [wm.vocab.decode(r) for r in wm.translator.greedy(feats, S.plan_lengths(wm, feats), cfg.max_tokens)]
-    L = feats.shape[1]
-    nll = torch.stack([wm.decoder.nll(feats, {"image": torch.as_tensor(v["image"])[None, None].expand(plans, L, 7, 7, 3),
-                                              "direction": torch.full((plans, L), v["direction"])})[:, :8]
-                       for v in views.values()], -1)  # (n, 8, 3): each landing view's NLL at each step
+    nll = view_nll(wm, feats, views)[:, :8]  # (n, 8, 3): each landing view's NLL at each step
     model = [names[i] for i in (nll.flatten(1).argmin(1) % len(names)).tolist()]
-    said = []
-    for s in sentences:
-        uses = narrators.read_teleports(s)
-        said.append(next((region for name, region in uses if name == "blue"), "no blue use") if uses is not None
-                    else "unreadable")
+    said = [blue_landing(s) for s in sentences]
     model_counts, said_counts = collections.Counter(model), collections.Counter(said)
     return {"run_dir": run_dir, "plans": plans, "real_use_accuracy": readers_on_real_uses(env, wm, views, cfg),
             "world_model": dict(model_counts), "translator": dict(said_counts),
