@@ -15,6 +15,11 @@ PAD, BOS, EOS = 0, 1, 2
 SPECIALS = ("<pad>", "<bos>", "<eos>")
 
 
+def normalise(text: str) -> str:
+    """Text as people type it -> the narrators' words: lowercase, punctuation and quotes dropped, single spaces."""
+    return " ".join(re.sub(r"[^\w\s]", " ", text.lower()).split())
+
+
 class Vocab:
     """Word-level tokenizer: word <-> id, with PAD/BOS/EOS."""
 

@@ -24,11 +24,21 @@ TINY = ["--explore-steps", "400", "--updates", "4", "--log-every", "2", "--eval-
         "--heads", "2", "--enc-layers", "1", "--dec-layers", "1", "--ff", "32", "--batch", "4",
         "--seq-len", "16", "--max-tokens", "24"]
 TINY_POLICY = ["--policy-updates", "2", "--eval-every", "1", "--eval-episodes", "2", "--imag-batch", "4",
-               "--horizon", "6", "--plan-len", "4"]
+               "--horizon", "6"]
 
 
 def tiny_config(*extra):
     return S.parse_config(TINY + list(extra))
+
+
+def tiny_translator(feat=10, vocab=12, max_tokens=24):
+    return S.Translator(feat, vocab, d_model=32, heads=2, enc_layers=1, dec_layers=1, ff=32, max_tokens=max_tokens)
+
+
+def tiny_world_model(env_name="babyai", *extra):
+    cfg = tiny_config("--env", env_name, *extra)
+    spec = S.ENVS[env_name]
+    return S.make_world_model(spec, spec.make(cfg), cfg), cfg
 
 
 # --- math ------------------------------------------------------------------------------------------------
@@ -81,7 +91,7 @@ def test_free_bits_clip_small_kl_and_pass_large_kl():
 def test_is_first_resets_h_z_and_previous_action():
     torch.manual_seed(0)
     cfg = tiny_config()
-    rssm = S.RSSM(embed=6, actions=3, cfg=cfg)
+    rssm = S.RSSM(6, 3, cfg.deter, cfg.stoch, cfg.classes, cfg.hidden)
     T = 5
     embed = torch.randn(2, T, 6)
     embed[1, :2] = torch.randn(2, 6)  # different history before the episode start at t=2
@@ -220,34 +230,32 @@ class ScriptedHead(torch.nn.Module):
 
 
 def test_greedy_decoding_stops_when_every_sentence_has_ended():
-    cfg = tiny_config()
-    translator = S.Translator(feat=10, vocab=12, cfg=cfg).eval()
+    translator = tiny_translator().eval()
     translator.head = ScriptedHead(12, stop=2)
-    out = translator.greedy(torch.randn(3, 5, 10), torch.tensor([5, 2, 1]), max_tokens=cfg.max_tokens)
+    out = translator.greedy(torch.randn(3, 5, 10), torch.tensor([5, 2, 1]))
     assert translator.head.calls == 3  # not max_tokens - 1: it stopped once every sentence said EOS
     assert out.tolist() == [[3, 3, EOS]] * 3
 
 
 def test_prefix_decoding_equals_decoding_each_prefix_alone():
     torch.manual_seed(0)
-    translator = S.Translator(feat=10, vocab=12, cfg=tiny_config()).eval()
+    translator = tiny_translator(max_tokens=10).eval()
     plans = torch.randn(2, 6, 10)
     lengths = torch.tensor([[2, 6, 1], [3, 5, 6]])  # (R, P): P prefixes of each plan
-    together = translator.greedy(plans, lengths, max_tokens=10)  # (R, P, n)
+    together = translator.greedy(plans, lengths)  # (R, P, n)
     for r in range(2):
         for p in range(3):
             n = int(lengths[r, p])
-            alone = translator.greedy(plans[r:r + 1, :n], lengths[r, p:p + 1], max_tokens=10)[0]
+            alone = translator.greedy(plans[r:r + 1, :n], lengths[r, p:p + 1])[0]
             assert together[r, p, :len(alone)].tolist() == alone.tolist()
             assert (together[r, p, len(alone):] == PAD).all()
 
 
 def test_kv_cache_decoding_matches_full_recompute():
     torch.manual_seed(0)
-    cfg = tiny_config()
-    translator = S.Translator(feat=10, vocab=12, cfg=cfg).eval()
+    translator = tiny_translator(max_tokens=8).eval()
     feats, lengths = torch.randn(4, 6, 10), torch.tensor([6, 3, 1, 4])
-    out = translator.greedy(feats, lengths, max_tokens=8)
+    out = translator.greedy(feats, lengths)
     tokens = torch.full((4, 1), BOS)
     for _ in range(out.shape[1]):  # no cache: rerun the whole prefix every step
         nxt = translator(feats, lengths, tokens)[:, -1].argmax(-1, keepdim=True)
@@ -258,7 +266,7 @@ def test_kv_cache_decoding_matches_full_recompute():
 
 def test_translator_loss_buckets_equal_one_padded_batch():
     torch.manual_seed(0)
-    translator = S.Translator(feat=10, vocab=12, cfg=tiny_config()).eval()
+    translator = tiny_translator().eval()
     feats, lengths = torch.randn(6, 7, 10), torch.tensor([7, 2, 5, 1, 3, 6])
     tokens = torch.tensor([[BOS, 3, 4, 5, EOS, PAD], [BOS, 3, EOS, PAD, PAD, PAD], [BOS, 3, 4, 5, 6, EOS],
                            [BOS, EOS, PAD, PAD, PAD, PAD], [BOS, 7, 8, EOS, PAD, PAD], [BOS, 9, EOS, PAD, PAD, PAD]])
@@ -270,16 +278,15 @@ def test_detached_translator_sends_no_gradient_into_the_rssm():
     env = envs.make_env("babyai")
     rng = np.random.default_rng(0)
     replay = S.Replay()
-    for ep in S.explore(env, 100, rng):
+    for ep in S.explore(env, 100, rng, rewarded=False):
         replay.add_episode(ep)
     for detach in (False, True):
-        cfg = tiny_config(*(["--detach-translator"] if detach else []))
-        wm = S.make_world_model(env, cfg)
+        wm, cfg = tiny_world_model("babyai", *(["--detach-translator"] if detach else []))
         chunk = replay.sample(2, 16, rng)
         windows = S.cut_windows(chunk["is_first"], cfg.window, rng)
         tokens = torch.as_tensor(S.narrate_windows(narrate_babyai, wm.vocab, chunk["narrator_state"], windows,
                                                    cfg.max_tokens))
-        _, metrics, _ = S.world_model_loss(wm, S.to_torch(chunk, "cpu"), windows, tokens)
+        _, metrics, _ = S.world_model_loss(wm, S.to_torch(chunk, wm.encoder.keys, "cpu"), windows, tokens)
         metrics["loss/trans"].backward()
         grad = wm.rssm.gru.linear.weight.grad
         assert (grad is None or grad.abs().sum() == 0) == detach
@@ -336,7 +343,7 @@ def test_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
 
 def test_prefix_encoding_equals_encoding_the_prefix_alone():
     torch.manual_seed(0)
-    translator = S.Translator(feat=10, vocab=12, cfg=tiny_config()).eval()
+    translator = tiny_translator().eval()
     plan = torch.randn(1, 8, 10)
     whole, prefix = translator.encode(plan), translator.encode(plan[:, :3])
     assert torch.allclose(whole[:, :3], prefix, atol=1e-5)
@@ -372,7 +379,7 @@ class StubTranslator:
     def __init__(self, reach):
         self.reach, self.calls = reach, []
 
-    def greedy(self, feats, lengths, max_tokens, goal=None):
+    def greedy(self, feats, lengths, goal=None):
         self.calls.append(tuple(lengths.shape))
         grid = lengths.view(len(feats), -1)  # (R, P)
         yes = BABYAI_VOCAB.encode("i will move around and " + GOAL)[1:]
@@ -386,7 +393,7 @@ class StubTranslator:
 
 
 def stub_model(reach):
-    return types.SimpleNamespace(translator=StubTranslator(reach), cfg=types.SimpleNamespace(max_tokens=20))
+    return types.SimpleNamespace(translator=StubTranslator(reach))
 
 
 def test_translation_reward_on_a_stub_translator():
@@ -408,13 +415,13 @@ def test_naive_reward_on_a_stub_translator():
 def test_extrinsic_reward_head_learns_the_true_goal_test():
     torch.manual_seed(0)
     env = envs.make_env("babyai")
-    cfg = tiny_config()
-    wm = S.make_world_model(env, cfg).eval()
+    wm, cfg = tiny_world_model()
+    wm.eval()
     replay = S.Replay()
-    for ep in S.explore(env, 300, np.random.default_rng(0)):
+    for ep in S.explore(env, 300, np.random.default_rng(0), rewarded=False):
         replay.add_episode(ep)
     obs, info = env.reset()  # a scripted visit to the purple box, so the goal holds on some steps
-    ep = S.start_episode(obs, info)
+    ep = S.start_episode(obs, info, rewarded=False)
     for action in [0, 0, 2, 2, 1, 1, 0, 1, 0]:
         obs, reward, terminated, _, info = env.step(action)
         S.record_step(ep, obs, action, reward, terminated, info)
@@ -450,15 +457,14 @@ def test_goal_the_narrator_cannot_say_is_refused_at_once(tmp_path, goal):
 
 def test_reward_decoding_with_a_goal_gives_the_same_first_hits():
     torch.manual_seed(0)
-    env = envs.make_env("babyai")
-    cfg = tiny_config()
-    wm = S.make_world_model(env, cfg).eval()
+    wm, cfg = tiny_world_model()
+    wm.eval()
     feats = torch.randn(8, 7, wm.translator.embed_latent.in_features)
     lengths = torch.arange(2, 8).expand(8, 6)
-    full = wm.translator.greedy(feats, lengths, cfg.max_tokens)  # (8, 6, n)
+    full = wm.translator.greedy(feats, lengths)  # (8, 6, n)
     vocab_goal = full[0, 3, 2:4]  # whatever two words the untrained translator says: a stand-in goal
     hits_full = S.entails(full.flatten(0, 1), vocab_goal).view(8, 6)
-    short = wm.translator.greedy(feats, lengths, cfg.max_tokens, goal=vocab_goal)
+    short = wm.translator.greedy(feats, lengths, goal=vocab_goal)
     hits_short = S.entails(short.flatten(0, 1), vocab_goal).view(8, 6)
     first = lambda hits: S.first_hit_reward(F.pad(hits, (1, 0)))
     assert hits_full.any()
@@ -576,20 +582,30 @@ def test_actor_critic_ignores_everything_after_a_terminal_state():
 
 
 def test_plan_evaluation_stops_where_the_model_or_the_episode_ends():
-    cfg = tiny_config("--plan-len", "15")
+    wm, cfg = tiny_world_model("babyai", "--horizon", "15")
+    wm.eval()
     env = envs.make_env("babyai")
-    wm = S.make_world_model(env, cfg).eval()
     actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
-    full = S.evaluate_plans(env, wm, actor, narrate_babyai, cfg, plan_end=lambda feats: cfg.plan_len)
+    whole_plan = lambda wm, feats: torch.tensor([feats.shape[1]])  # noqa: E731  the model never predicts an end
+    full = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, whole_plan, seed=0)
     assert [p["steps"] for p in full] == [15, 15, 15, 15, 4]  # the env's 64-step limit ends the last one
     for p in full:
         assert 0 <= p["bleu4"] <= 1 and len(p["narration"].split()) >= 4
-    predicted = S.evaluate_plans(env, wm, actor, narrate_babyai, cfg, plan_end=lambda feats: 6)
-    assert [p["steps"] for p in predicted] == [6]  # the model predicts the end after 6 steps
+    predicted = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, lambda wm, feats: torch.tensor([7]), seed=0)
+    assert [p["steps"] for p in predicted] == [6]  # the model predicts the end after 6 steps (7 latent states)
     steps = iter(range(1, 100))
-    real = S.evaluate_plans(env, wm, actor, narrate_babyai, cfg, plan_end=lambda feats: cfg.plan_len,
+    real = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, whole_plan, seed=0,
                             real_end=lambda info: next(steps) == 20)
     assert [p["steps"] for p in real] == [15, 5]  # the real episode ends at its 20th step
+
+
+def test_predicted_plan_ends_from_the_continue_head_and_from_the_goal():
+    wm = types.SimpleNamespace(continues=lambda feats: feats[..., 0])  # "not terminal" probability = feature 0
+    feats = torch.ones(2, 5, 1)
+    feats[0, 3, 0] = 0.0  # plan 0: s_3 is terminal
+    assert S.plan_lengths_from_continue(wm, feats).tolist() == [4, 5]  # s_0..s_3, and the whole plan
+    stub = stub_model(reach=[3, 99])
+    assert S.plan_lengths_from_goal(stub, torch.zeros(2, 5, 4), GOAL_IDS).tolist() == [3, 5]
 
 
 TINY_TELEPORT = ["--env", "teleport", "--env-steps", "600", "--prefill", "200", "--train-every", "8",
@@ -628,7 +644,7 @@ def test_teleporter_terminates_only_at_the_goal_and_the_replay_says_so():
     u.agent_pos, u.agent_dir = (7, 1), 0  # beside the goal, facing it
     obs, reward, terminated, truncated, info = env.step(2)
     assert terminated and not truncated and reward > 0.5
-    episodes = S.explore(env, 1200, np.random.default_rng(0))
+    episodes = S.explore(env, 1200, np.random.default_rng(0), rewarded=True)
     for ep in episodes:
         assert (ep["is_terminal"] == (ep["reward"] > 0)).all()  # a terminal step is exactly a goal step
         if len(ep["is_first"]) == env.max_steps + 1:  # a time-out is not a terminal
@@ -643,21 +659,79 @@ def test_perfect_readings_have_a_small_tvd_that_shrinks_with_more_plans():
     assert S.perfect_readings([None, [("green", "x")]], rng)[0][0][0] == "green"  # unreadable ones dropped
 
 
-def test_continue_target_comes_from_terminals_in_the_world_model_loss():
+def test_continue_target_is_one_minus_is_terminal_and_reward_terms_follow_the_batch():
     torch.manual_seed(0)
-    cfg = tiny_config("--env", "teleport", "--max-tokens", "40")
+    wm, cfg = tiny_world_model("teleport", "--max-tokens", "40")
     env = envs.make_env("teleport")
-    wm = S.make_world_model(env, cfg)
-    chunk = S.Replay()
-    for ep in S.explore(env, 200, np.random.default_rng(0)):
-        chunk.add_episode(ep)
-    batch = chunk.sample(2, 16, np.random.default_rng(0))
-    windows = S.cut_windows(batch["is_first"], cfg.window, np.random.default_rng(0))
-    tokens = torch.as_tensor(S.narrate_windows(narrators.narrate_teleport, wm.vocab, batch["narrator_state"],
+    replay = S.Replay()
+    for ep in S.explore(env, 200, np.random.default_rng(0), rewarded=True):
+        replay.add_episode(ep)
+    chunk = replay.sample(2, 16, np.random.default_rng(0))
+    chunk["is_terminal"] = np.zeros_like(chunk["is_terminal"])
+    chunk["is_terminal"][0, 5] = chunk["is_terminal"][1, 9] = True  # a mix, so a swapped target shows
+    windows = S.cut_windows(chunk["is_first"], cfg.window, np.random.default_rng(0))
+    tokens = torch.as_tensor(S.narrate_windows(narrators.narrate_teleport, wm.vocab, chunk["narrator_state"],
                                                windows, cfg.max_tokens))
-    losses = []
-    for terminal in (False, True):
-        batch["is_terminal"] = np.full_like(batch["is_terminal"], terminal)
-        torch.manual_seed(1)
-        losses.append(float(S.world_model_loss(wm, S.to_torch(batch, "cpu"), windows, tokens)[1]["loss/pred"].detach()))
-    assert losses[0] != losses[1]  # the continue head's target moved with is_terminal
+    batch = S.to_torch(chunk, wm.encoder.keys, "cpu")
+    _, metrics, feat = S.world_model_loss(wm, batch, windows, tokens)
+    logits = wm.cont(feat).squeeze(-1)
+    terminal = batch["is_terminal"].float()
+    expected = F.binary_cross_entropy_with_logits(logits, 1.0 - terminal)
+    assert metrics["loss/cont"].item() == pytest.approx(expected.item(), rel=1e-5)
+    swapped = F.binary_cross_entropy_with_logits(logits, terminal)
+    assert metrics["loss/cont"].item() != pytest.approx(swapped.item(), rel=1e-3)
+    no_reward = {k: v for k, v in batch.items() if k not in ("reward", "is_terminal")}  # a reward-free replay
+    _, metrics, _ = S.world_model_loss(wm, no_reward, windows, tokens)
+    assert "loss/cont" not in metrics and "loss/reward" not in metrics
+
+
+def test_online_actor_critic_starts_from_every_replayed_posterior_state():
+    torch.manual_seed(0)
+    wm, cfg = tiny_world_model("teleport")
+    ac = S.ActorCritic(wm.feat_size, wm.actions, cfg)
+    seen = {}
+    ac.update = lambda feats, actions, reward, cont: seen.update(feats=feats, actions=actions, reward=reward,
+                                                                 cont=cont) or {}
+    feat = torch.randn(3, 5, wm.feat_size)  # (B, T, F) posterior feats of a replayed batch
+    is_terminal = torch.zeros(3, 5, dtype=torch.bool)
+    is_terminal[1, 2] = True
+    S.actor_critic_from_replay(wm, ac, feat, is_terminal, horizon=4)
+    assert seen["feats"].shape == (15, 5, wm.feat_size) and seen["actions"].shape == (15, 4)
+    assert torch.equal(seen["feats"][:, 0], feat.flatten(0, 1))  # every one of the B*T states is a start
+    assert seen["cont"][:, 0].tolist() == [0.0 if i == 7 else 1.0 for i in range(15)]  # a terminal start
+    assert torch.allclose(seen["reward"], wm.reward.predict(seen["feats"]))  # the learned reward head
+
+
+def test_imagination_samples_the_prior_not_the_posterior():
+    torch.manual_seed(0)
+    rssm = S.RSSM(6, 3, deter=8, stoch=4, classes=5, hidden=8, unimix=0.0)
+    for net, cls in ((rssm.prior_net, 0), (rssm.posterior_net, 1)):  # prior says class 0, posterior class 1
+        torch.nn.init.zeros_(net[-1].weight)
+        with torch.no_grad():
+            net[-1].bias.copy_(torch.tensor([100.0 if k == cls else 0.0 for k in range(5)] * 4))
+    h, z = rssm.initial(7, "cpu")
+    feats, _ = rssm.imagine(h, z, 6, torch.randint(0, 3, (7, 6)))  # (7, 7, F): start + 6 imagined
+    _, zs = rssm.split(feats[:, 1:])
+    assert (zs.unflatten(-1, (4, 5)).argmax(-1) == 0).all()
+    _, z_post, _ = rssm.observe_step(h, z, torch.zeros(7, 3), torch.randn(7, 6), torch.zeros(7, dtype=torch.bool))
+    assert (z_post.unflatten(-1, (4, 5)).argmax(-1) == 1).all()  # the posterior really says something else
+
+
+def test_one_percent_unimix_in_prior_posterior_and_actor():
+    rssm = S.RSSM(6, 3, deter=8, stoch=4, classes=5, hidden=8)  # unimix 0.01 by default
+    logits = rssm.logits(torch.tensor([[50.0, 0, 0, 0, 0] * 4]))  # a near one-hot raw distribution
+    assert torch.allclose(logits.exp().min(), torch.tensor(0.01 / 5), rtol=1e-4)
+    assert torch.allclose(logits.exp().sum(-1), torch.ones(1, 4))
+    for probs in (rssm.prior(torch.randn(9, 8)).exp(),
+                  rssm.observe_step(torch.zeros(9, 8), torch.zeros(9, 20), torch.zeros(9, 3), torch.randn(9, 6),
+                                    torch.zeros(9, dtype=torch.bool))[2].exp()):
+        assert (probs >= 0.01 / 5 - 1e-6).all()
+    torch.manual_seed(0)
+    draws = S.RSSM.sample(logits.expand(20000, 4, 5))  # (20000, 20)
+    off = 1 - draws.unflatten(-1, (4, 5))[..., 0].mean()
+    assert off.item() == pytest.approx(0.01 * 4 / 5, abs=0.002)  # 0.8% of draws leave the mode
+    actor = S.Actor(8, 3, 16)
+    torch.nn.init.zeros_(actor.net[-1].weight)
+    with torch.no_grad():
+        actor.net[-1].bias.copy_(torch.tensor([60.0, 0.0, 0.0]))
+    assert torch.allclose(actor.log_probs(torch.randn(2, 8)).exp()[:, 1:], torch.tensor(0.01 / 3), rtol=1e-4)
