@@ -1309,7 +1309,7 @@ def train_world_model(cfg: Config, spec: EnvSpec, env, run_dir, state=None):
     ckpt = {"settings": settings_of(cfg, WORLD_MODEL_KEYS), "state_dict": wm.state_dict(), "vocab": wm.vocab.words,
             "timing": {"explore_s": round(explore_s, 1), "train_s": round(train_s, 1),
                        "updates_per_s": round(cfg.updates / train_s, 2)}}
-    save_atomic(ckpt, os.path.join(run_dir, "world_model.pt"))  # saved before the report, which a rerun redoes
+    save_final(ckpt, os.path.join(run_dir, "world_model.pt"))  # saved before the report, which a rerun redoes
     print(f"saved {os.path.join(run_dir, 'world_model.pt')}; exploration {explore_s:.0f} s, training {train_s:.0f} s")
     return wm, ckpt
 
@@ -1499,8 +1499,7 @@ def train_online(cfg: Config, spec: EnvSpec, run_dir):
     ckpt = {"settings": settings_of(cfg, ONLINE_KEYS), "state_dict": run.wm.state_dict(), "vocab": run.wm.vocab.words,
             "actor": run.ac.actor.state_dict(), "critic": run.ac.critic.state_dict(), "history": history,
             "train_s": round(time.time() - start, 1)}
-    save_atomic(ckpt, os.path.join(run_dir, "somniloquy.pt"))
-    os.remove(os.path.join(run_dir, RESUME)) if os.path.exists(os.path.join(run_dir, RESUME)) else None
+    save_final(ckpt, os.path.join(run_dir, "somniloquy.pt"))
     print(f"saved {os.path.join(run_dir, 'somniloquy.pt')}; online training {ckpt['train_s']:.0f} s")
     return final_report(cfg, spec, run.eval_env, run.wm.eval().requires_grad_(False), run.ac.actor, run_dir, history[-1])
 
@@ -1616,6 +1615,13 @@ def save_atomic(obj, path):
     """A checkpoint is written whole or not at all: a run killed while saving keeps the previous one."""
     torch.save(obj, path + ".tmp")
     os.replace(path + ".tmp", path)
+
+def save_final(ckpt, path):
+    """The finished model; the resume state beside it has served its purpose."""
+    save_atomic(ckpt, path)
+    if os.path.exists(os.path.join(os.path.dirname(path), RESUME)):
+        os.remove(os.path.join(os.path.dirname(path), RESUME))
+
 
 def read_checkpoint(path, device):
     try:

@@ -206,6 +206,15 @@ def test_tokenizer_round_trip():
     assert BABYAI_VOCAB.decode(ids[1:] + [PAD, 5, 6]) == sentence  # everything after EOS is dropped
 
 
+def test_goals_as_people_type_them_become_the_narrators_words():
+    for typed in ("Go to the BLUE ball.", "  go to the blue ball!  ", '"go to the blue ball"', "go to  the blue ball?"):
+        assert narrators.normalise(typed) == "go to the blue ball"
+        cfg = S.parse_config(["--goal", typed])
+        assert S.check_goal(cfg, S.ENVS["babyai"]) == ("go to the blue ball", None)
+    goal, error = S.check_goal(S.parse_config(["--goal", " "]), S.ENVS["babyai"])
+    assert goal is None and "--goal is empty" in error and "go to the red key" in error
+
+
 def test_goal_parsing():
     assert narrators.parse_babyai_goal("Go to the blue ball") == ("blue", "ball")
     for bad in ("go to the blue dragon", "fetch the blue ball", "go to the ball"):
@@ -446,7 +455,7 @@ def test_return_scale_statistics_move():
     assert S.ReturnScale().update(torch.zeros(10)) == 1.0  # never divides by less than 1
 
 
-@pytest.mark.parametrize("goal", ["go to the blue dragon", "fetch the blue ball", "go to the grey ball"])
+@pytest.mark.parametrize("goal", ["go to the blue dragon", "fetch the blue ball", "go to the grey ball", "", "  ", "?"])
 def test_goal_the_narrator_cannot_say_is_refused_at_once(tmp_path, goal):
     result = run_cli("--goal", goal, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr
@@ -735,3 +744,89 @@ def test_one_percent_unimix_in_prior_posterior_and_actor():
     with torch.no_grad():
         actor.net[-1].bias.copy_(torch.tensor([60.0, 0.0, 0.0]))
     assert torch.allclose(actor.log_probs(torch.randn(2, 8)).exp()[:, 1:], torch.tensor(0.01 / 3), rtol=1e-4)
+
+
+# --- the online loop: its own evaluation env and generators, seeded, resumable -----------------------------
+
+def metric_rows(path, drop=("time_s",)):
+    """The metric lines of a run, without the wall-clock fields that differ between any two runs."""
+    return [{k: v for k, v in json.loads(line).items() if k not in drop} for line in open(path)]
+
+
+def test_two_tiny_runs_with_one_seed_write_identical_metrics(tmp_path):
+    for name, args, files in (("bb", [*TINY, *TINY_POLICY, "--goal", "go to the blue ball"],
+                               ["wm_metrics.jsonl", "policy-go_to_the_blue_ball-translation/policy_metrics.jsonl"]),
+                              ("tp", [*TINY, *TINY_TELEPORT], ["metrics.jsonl"])):
+        for run in ("a", "b"):
+            result = run_cli(*args, "--run-dir", str(tmp_path / f"{name}-{run}"), cwd=tmp_path)
+            assert result.returncode == 0, result.stderr
+        for f in files:
+            a, b = (metric_rows(tmp_path / f"{name}-{run}" / f) for run in ("a", "b"))
+            assert a == b and len(a) >= 2, (name, f)
+
+
+def test_evaluation_settings_leave_the_training_run_untouched(tmp_path):
+    train_rows = []
+    for run, extra in (("a", []), ("b", ["--tvd-plans", "7", "--tvd-every", "200"])):
+        result = run_cli(*TINY, *TINY_TELEPORT, *extra, "--run-dir", str(tmp_path / run), cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+        train_rows.append([r for r in metric_rows(tmp_path / run / "metrics.jsonl") if "loss/trans" in r])
+    assert train_rows[0] == train_rows[1] and len(train_rows[0]) == 5
+
+
+def test_evaluation_plays_its_own_env_and_leaves_the_training_episode_alone(tmp_path):
+    torch.manual_seed(0)
+    cfg = tiny_config(*TINY_TELEPORT)
+    run = S.OnlineRun(cfg, S.ENVS["teleport"], str(tmp_path))
+    assert run.eval_env is not run.env
+    for _ in range(5):
+        run.act()
+    u = run.env.env.unwrapped
+    before = (tuple(u.agent_pos), u.agent_dir, u.step_count, len(run.episode["is_first"]), len(run.replay))
+    run.evaluate()
+    assert (tuple(u.agent_pos), u.agent_dir, u.step_count, len(run.episode["is_first"]), len(run.replay)) == before
+    for _ in range(300):  # every stored transition is one the environment can make: a turn, a move, a teleport
+        run.act()
+    for ep in [run.replay.flat, finish_episode_states(run.episode)]:
+        states, first = ep["narrator_state"], ep["is_first"]
+        for prev, cur, new in zip(states[:-1], states[1:], first[1:]):
+            if not new and cur[3] < 0:
+                moved = abs(cur[0] - prev[0]) + abs(cur[1] - prev[1])
+                assert moved <= 1 and (moved == 0 or cur[2] == prev[2]), (prev, cur)
+
+
+def finish_episode_states(ep):
+    return {k: np.asarray(v) for k, v in ep.items() if k in ("narrator_state", "is_first")}
+
+
+def run_until_checkpoint_then_kill(args, run_dir, cwd):
+    """Start a run, wait for its first checkpoint, stop it with SIGTERM (as a scheduler would): its stderr."""
+    import signal
+    import time
+    proc = subprocess.Popen([sys.executable, os.path.abspath("somniloquy.py"), *args, "--run-dir", run_dir],
+                            cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not os.path.exists(os.path.join(run_dir, "resume.pt")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr  # it was stopped part-way, not finished
+    assert "resume.pt" in stderr and "Traceback" not in stderr
+    return stderr
+
+
+def test_killed_runs_go_on_from_their_last_checkpoint(tmp_path):
+    babyai = [*TINY, "--updates", "40", "--checkpoint-every", "5", "--log-every", "5"]
+    teleport = [*TINY, *TINY_TELEPORT, "--env-steps", "1000", "--checkpoint-every", "5"]
+    for name, args, metrics in (("bb", babyai, "wm_metrics.jsonl"), ("tp", teleport, "metrics.jsonl")):
+        whole, killed = str(tmp_path / f"{name}-whole"), str(tmp_path / f"{name}-killed")
+        assert run_cli(*args, "--run-dir", whole, cwd=tmp_path).returncode == 0
+        run_until_checkpoint_then_kill(args, killed, tmp_path)
+        again = run_cli(*args, "--run-dir", killed, cwd=tmp_path)
+        assert again.returncode == 0 and "going on from" in again.stdout, again.stderr
+        assert not os.path.exists(os.path.join(killed, "resume.pt"))  # a finished run leaves no resume state
+        a, b = metric_rows(os.path.join(whole, metrics)), metric_rows(os.path.join(killed, metrics))
+        counters = [{k: r[k] for k in ("update", "env_steps", "updates") if k in r} for r in a]
+        assert counters == [{k: r[k] for k in ("update", "env_steps", "updates") if k in r} for r in b]
+        if name == "bb":  # a fixed replay and every generator restored: the very same run
+            assert a == b
