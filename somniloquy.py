@@ -1,14 +1,14 @@
 """Somniloquy in one file: a DreamerV3 world model that learns to say, in words, what its latent plans mean.
 
 Paper: "Translating Latent State World Model Representations into Natural Language" (Somniloquy).
-A transformer *translator* f_trans reads a sequence of RSSM latent states s_hat_{0:M} and writes the
-sentence a rule-based narrator would say about the true states behind them (Section 4, Algorithm 1). It is
-trained in the same update as the world model, and its loss may shape the latents (option (a), the
-default) or not (option (b), ``--detach-translator``). The same translator turns a language goal into a
-reward: a latent state is rewarded when the translation of the plan up to it first contains the goal
-(Section 5), so a policy can be trained inside the frozen world model with no reward from the environment
-(Algorithm 2). Online environments train the whole agent on the task reward (Algorithm 1 with acting) and
-score the translations of the agent's plans against what really happens (research questions 1-3).
+A transformer *translator* f_trans reads a sequence of RSSM latent states s_hat_{0:M} and writes the sentence
+a rule-based narrator would say about the true states behind them (Section 4, Algorithm 1). It is trained in
+the same update as the world model, and its loss may shape the latents (option (a), the default) or not
+(option (b), ``--detach-translator``). The same translator turns a language goal into a reward: a latent
+state is rewarded when the translation of the plan up to it first contains the goal (Section 5), so a policy
+can be trained inside the frozen world model with no reward from the environment (Algorithm 2). Online
+environments train the whole agent on their task reward (Algorithm 1 with acting) and score what the
+translations of the agent's plans say against what really happens (research questions 1-3).
 
 Run:
     python somniloquy.py --env babyai                               # 50K random steps -> world model
@@ -16,27 +16,23 @@ Run:
     python somniloquy.py --env teleport                             # online training, TVD of sampled plans
 A run killed part-way goes on from its last checkpoint when started again with the same command.
 
-Shape letters used in comments (one meaning each):
-    B batch of sequences    T time steps of a replayed chunk   L steps of an imagined rollout (horizon)
-    S stochastic groups     K classes per group     D deter (size of h)     F feat = D + S*K
-    E encoder embedding     A actions       W translation windows   M latent steps of a window
-    N tokens of a sentence  V vocabulary    d translator width      nh attention heads
-    R, P decoding grid: P sentences (e.g. the prefixes of a plan) for each of R latent sequences
+Shape letters in comments (one meaning each):
+    B batch of sequences   T steps of a replayed chunk   L steps of an imagined rollout   A actions
+    S stochastic groups    K classes per group   D deter (size of h)   F feat = D + S*K   E embedding
+    W translation windows  M latent steps of a window   N tokens of a sentence   V vocabulary
+    d translator width     nh attention heads    R, P decoding grid: P sentences for each of R latent rows
 
-Contents (top to bottom, leaves before what uses them; sections 1-9 are the whole method):
-    1. Config                       every field is a command-line flag; its comment is its --help
-    2. Math helpers                 symlog, two-hot, lambda-return, sinusoidal positions
-    3. World model (Section 3)      grid encoder/decoder, LayerNorm GRU, RSSM, heads, KL balancing,
-                                    WorldModel, the posterior filter of Algorithm 1 lines 4-5
-    4. Translator (Section 4)       f_phi, T_enc, T_dec with a key/value cache for greedy decoding
-    5. Data (Alg. 1 l. 3-7, 10, 14-15)  episode records, exploration, Replay, translation windows
-    6. The Algorithm 1 update       world-model + translator loss, one training step
-    7. DreamerV3 actor-critic       Actor, return scale, ActorCritic, imagination from replayed states
-    8. Algorithm 2 (Section 5)      entailment, first-hit reward, translation / naive / extrinsic rewards,
-                                    where the model predicts that a plan ends
-    9. Evaluators (Section 6.1)     held-out windows, real success, plans vs execution, TVD
-   10. Experiments                  one table per environment, the BabyAI phases, the online loop, main()
-   11. Plumbing                     metric rows, plots, checkpoints
+Contents (leaves before what uses them; sections 1-9 are the whole method, 10-11 run it):
+    1. Config             2. Math helpers (symlog, two-hot, lambda-return)
+    3. World model (Section 3): grid encoder/decoder, LayerNorm GRU, RSSM, heads, KL balancing, WorldModel,
+       the posterior filter of Algorithm 1 lines 4-5
+    4. Translator (Section 4): f_phi, T_enc, T_dec, greedy decoding with a key/value cache
+    5. Data (Algorithm 1 lines 3-7, 10, 14-15): episode records, exploration, Replay, translation windows
+    6. The Algorithm 1 update       7. DreamerV3 actor-critic, also from replayed posterior states
+    8. Algorithm 2 (Section 5): entailment, first-hit / naive / extrinsic rewards, a plan's predicted end
+    9. Evaluators (Section 6.1): held-out windows, real success, plans vs execution, TVD
+   10. Experiments: one table row per environment, the BabyAI phases, the online loop, main()
+   11. Plumbing: metric rows, plots, checkpoints
 """
 
 import argparse
@@ -69,92 +65,88 @@ logging.getLogger("sacrebleu").setLevel(logging.ERROR)  # it warns on every sent
 # 1. Config
 # =========================================================================================================
 
-def flag(default, help_text, **kw):
-    return field(default=default, metadata={"help": help_text, **kw})
+def flag(default, help_text, saved=False, **kw):
+    """A Config field: its command-line flag's help text, and whether a checkpoint must match it (saved)."""
+    return field(default=default, metadata={"help": help_text, "saved": saved, **kw})
 
-# Flags whose default depends on the environment; a flag given on the command line always wins.
-ENV_DEFAULTS = {"babyai": {"horizon": 31}, "teleport": {"horizon": 15}}
+
+ENV_DEFAULTS = {"babyai": {"horizon": 31}, "teleport": {"horizon": 15}}  # a flag given always wins
+ONLINE_ONLY, OFFLINE_ONLY = ("env_steps", "prefill", "train_every", "horizon", "actor_lr", "critic_lr", "entropy",
+                             "gamma", "lam"), ("explore_steps", "updates")
+
 
 @dataclass
 class Config:
-    env: str = flag("babyai", "environment: babyai (language goals, Algorithm 2) or teleport (online training, "
-                    "TVD)", choices=list(ENV_DEFAULTS))
-    layout_seed: int = flag(100, "BabyAI layout seed (100 holds each of the paper's four goal objects once)")
-    seed: int = flag(0, "seed of everything random in training: env, exploration, replay sampling, networks")
+    env: str = flag("babyai", "babyai (language goals, Algorithm 2) or teleport (online, TVD)", True,
+                    choices=list(ENV_DEFAULTS))
+    layout_seed: int = flag(100, "BabyAI layout (100 holds each of the paper's four goal objects once)", True)
+    seed: int = flag(0, "seed of everything random in training: env, exploration, replay, networks", True)
     device: str = flag("cpu", "torch device, e.g. cpu or cuda")
-    run_dir: str = flag("", "where checkpoints and metrics go (default runs/babyai-layout<layout_seed>, "
-                        "runs/teleport[-detached]-seed<seed>)")
+    run_dir: str = flag("", "checkpoints and metrics (default runs/babyai-layout<L>, runs/teleport[-detached]-seed<S>)")
     retrain: bool = flag(False, "train anew even if the run directory holds a finished model")
     checkpoint_every: int = flag(250, "updates between resumable checkpoints")
     # data (Section 6.1.2: 50K steps of a uniform random policy, no reward, no termination)
-    explore_steps: int = flag(50_000, "babyai: environment steps of uniform-random exploration to train on")
+    explore_steps: int = flag(50_000, "babyai: env steps of uniform-random exploration to train on", True)
     eval_windows: int = flag(2000, "babyai: held-out windows the translation report is measured on")
     # world model (DreamerV3)
-    deter: int = flag(256, "size of the deterministic state h")
-    stoch: int = flag(16, "number of categorical latent groups S in z")
-    classes: int = flag(16, "classes K per latent group")
-    hidden: int = flag(256, "width of the MLPs")
-    unimix: float = flag(0.01, "uniform mix into prior and posterior probabilities")
-    free_bits: float = flag(1.0, "KL free bits (nats, on the KL summed over groups)")
-    beta_pred: float = flag(1.0, "weight of the prediction (reconstruction, reward, continue) loss")
-    beta_dyn: float = flag(0.5, "weight of KL(sg(post) || prior)")
-    beta_rep: float = flag(0.1, "weight of KL(post || sg(prior))")
-    wm_lr: float = flag(3e-4, "world-model and translator learning rate (Adam)")
-    batch: int = flag(16, "replayed sequences per update")
-    seq_len: int = flag(64, "steps per replayed sequence")
-    updates: int = flag(2000, "babyai: world-model updates")
+    deter: int = flag(256, "size of the deterministic state h", True)
+    stoch: int = flag(16, "number of categorical latent groups S in z", True)
+    classes: int = flag(16, "classes K per latent group", True)
+    hidden: int = flag(256, "width of the MLPs", True)
+    unimix: float = flag(0.01, "uniform mix into prior and posterior probabilities", True)
+    free_bits: float = flag(1.0, "KL free bits (nats, on the KL summed over groups)", True)
+    beta_pred: float = flag(1.0, "weight of the prediction (reconstruction, reward, continue) loss", True)
+    beta_dyn: float = flag(0.5, "weight of KL(sg(post) || prior)", True)
+    beta_rep: float = flag(0.1, "weight of KL(post || sg(prior))", True)
+    wm_lr: float = flag(3e-4, "world-model and translator learning rate (Adam)", True)
+    batch: int = flag(16, "replayed sequences per update", True)
+    seq_len: int = flag(64, "steps per replayed sequence", True)
+    updates: int = flag(2000, "babyai: world-model updates", True)
     # translator (Section 4)
-    d_model: int = flag(128, "translator width d")
-    heads: int = flag(4, "attention heads")
-    enc_layers: int = flag(2, "transformer encoder layers")
-    dec_layers: int = flag(2, "transformer decoder layers")
-    ff: int = flag(256, "transformer feed-forward width")
-    dropout: float = flag(0.1, "transformer dropout")
-    window: int = flag(32, "longest latent window M the translator reads (>= horizon + 1)")
-    max_tokens: int = flag(96, "longest sentence N in tokens, BOS and EOS included")
-    trans_windows: int = flag(48, "windows per update the translator trains on (a random subset of the cut)")
-    beta_trans: float = flag(10.0, "weight of the translation loss in the world-model loss")
-    detach_translator: bool = flag(False, "option (b): stop translation gradients at the latents")
+    d_model: int = flag(128, "translator width d", True)
+    heads: int = flag(4, "attention heads", True)
+    enc_layers: int = flag(2, "transformer encoder layers", True)
+    dec_layers: int = flag(2, "transformer decoder layers", True)
+    ff: int = flag(256, "transformer feed-forward width", True)
+    dropout: float = flag(0.1, "transformer dropout", True)
+    window: int = flag(32, "longest latent window M the translator reads (>= horizon + 1)", True)
+    max_tokens: int = flag(96, "longest sentence N in tokens, BOS and EOS included", True)
+    trans_windows: int = flag(48, "windows per update the translator trains on (a random subset of the cut)", True)
+    beta_trans: float = flag(10.0, "weight of the translation loss in the world-model loss", True)
+    detach_translator: bool = flag(False, "option (b): stop translation gradients at the latents", True)
     # behaviour: Algorithm 2 on babyai, online DreamerV3 elsewhere
-    horizon: int = flag(None, "imagined steps of a rollout: the actor-critic's horizon, the plan length of "
-                        "the plan evaluator and the step limit of real babyai evaluation episodes "
-                        "(babyai 31, the paper's; teleport 15, DreamerV3's)")
+    horizon: int = flag(None, "imagined steps of a rollout: the actor-critic's horizon, the plan evaluator's plan "
+                        "length, the step limit of real babyai episodes (babyai 31, the paper's; teleport 15)", True)
     goal: str = flag(None, "babyai: language goal, e.g. 'go to the blue ball' (none: world model only)")
-    reward: str = flag("translation", "babyai: how imagined states are rewarded: translation (first prefix "
-                       "entailing the goal, the paper's), naive (whole plan), extrinsic (reward head on the true "
-                       "goal test)", choices=["translation", "naive", "extrinsic"])
+    reward: str = flag("translation", "babyai: how imagined states are rewarded: translation (the first prefix "
+                       "entailing the goal, the paper's), naive (the whole plan), extrinsic (a reward head on the "
+                       "true goal test)", choices=["translation", "naive", "extrinsic"])
     world_model: str = flag("", "a saved world_model.pt / somniloquy.pt to use (default: the run directory's)")
     policy_updates: int = flag(500, "babyai: actor-critic updates inside the frozen world model")
     imag_batch: int = flag(64, "babyai: imagined rollouts per policy update, all from the start state")
-    actor_lr: float = flag(1e-4, "actor learning rate (Adam)")
-    critic_lr: float = flag(1e-4, "critic learning rate (Adam)")
-    entropy: float = flag(3e-4, "entropy bonus on the normalised advantage")
-    gamma: float = flag(0.997, "discount")
-    lam: float = flag(0.95, "lambda of the lambda-returns")
+    actor_lr: float = flag(1e-4, "actor learning rate (Adam)", True)
+    critic_lr: float = flag(1e-4, "critic learning rate (Adam)", True)
+    entropy: float = flag(3e-4, "entropy bonus on the normalised advantage", True)
+    gamma: float = flag(0.997, "discount", True)
+    lam: float = flag(0.95, "lambda of the lambda-returns", True)
     eval_every: int = flag(25, "babyai: policy updates between real-environment evaluations")
     eval_episodes: int = flag(10, "babyai: real episodes per evaluation")
     # online training (Algorithm 1 with acting; research questions 1-3)
-    env_steps: int = flag(30_000, "online: environment steps of training, prefill included")
-    prefill: int = flag(2_000, "online: uniform-random steps collected before training starts")
-    train_every: int = flag(16, "online: env steps per update of world model + translator + actor-critic "
-                            "(train ratio = batch * seq-len / train-every replayed steps per env step)")
+    env_steps: int = flag(30_000, "online: env steps of training, prefill included", True)
+    prefill: int = flag(2_000, "online: uniform-random steps collected before training starts", True)
+    train_every: int = flag(16, "online: env steps per update of world model + translator + actor-critic (train "
+                            "ratio = batch * seq-len / train-every replayed steps per env step)", True)
     tvd_every: int = flag(5_000, "teleport: env steps between evaluations")
     tvd_episodes: int = flag(15, "teleport: real episodes per evaluation")
     tvd_plans: int = flag(30, "teleport: plans with sampled latents drawn from each start state")
     log_every: int = flag(50, "updates between metric lines")
 
-# What a saved world model was trained with; a checkpoint that differs in any of these is not reused.
-WORLD_MODEL_KEYS = ("env", "layout_seed", "seed", "explore_steps", "deter", "stoch", "classes", "hidden",
-                    "unimix", "free_bits", "beta_pred", "beta_dyn", "beta_rep", "wm_lr", "batch", "seq_len",
-                    "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "dropout", "window",
-                    "max_tokens", "trans_windows", "beta_trans", "detach_translator")
-# ... and what an online run was trained with, its actor-critic included.
-ONLINE_KEYS = tuple(k for k in WORLD_MODEL_KEYS if k not in ("explore_steps", "updates")) + (
-    "env_steps", "prefill", "train_every", "horizon", "actor_lr", "critic_lr", "entropy", "gamma", "lam")
-POSITIVE = ("checkpoint_every", "explore_steps", "eval_windows", "deter", "stoch", "classes", "hidden", "batch",
-            "seq_len", "updates", "d_model", "heads", "enc_layers", "dec_layers", "ff", "window", "trans_windows",
-            "log_every", "policy_updates", "horizon", "imag_batch", "eval_every", "eval_episodes", "env_steps",
-            "prefill", "train_every", "tvd_every", "tvd_episodes", "tvd_plans")
+
+SAVED = tuple(f.name for f in dataclasses.fields(Config) if f.metadata["saved"])
+# What a saved world model, or an online run, was trained with; a checkpoint that differs is not reused.
+WORLD_MODEL_KEYS = tuple(k for k in SAVED if k not in ONLINE_ONLY)
+ONLINE_KEYS = tuple(k for k in SAVED if k not in OFFLINE_ONLY)
+
 
 def parse_config(argv=None) -> Config:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -164,28 +156,24 @@ def parse_config(argv=None) -> Config:
         parser.add_argument(name, default=None, help=f"{f.metadata['help']} (default: {shown})", **kw)
     given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}  # None: not given
     cfg = Config(**{**ENV_DEFAULTS[given.get("env", Config.env)], **given})
-    for name in POSITIVE:
-        if getattr(cfg, name) <= 0:
-            parser.error(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
-    if cfg.d_model % cfg.heads:
-        parser.error(f"--d-model ({cfg.d_model}) must be divisible by --heads ({cfg.heads})")
-    if cfg.max_tokens < 3:
-        parser.error("--max-tokens must be at least 3 (BOS, one word, EOS)")
-    if not 0 <= cfg.unimix < 1 or not 0 <= cfg.dropout < 1:
-        parser.error("--unimix and --dropout must lie in [0, 1)")
-    if cfg.explore_steps < cfg.seq_len:
-        parser.error(f"--explore-steps ({cfg.explore_steps}) must be at least --seq-len ({cfg.seq_len})")
-    if cfg.env != "babyai" and cfg.goal is not None:
-        parser.error("--goal is for --env babyai; the other environments train on their task reward")
-    if cfg.env != "babyai" and not cfg.seq_len <= cfg.prefill < cfg.env_steps:
-        parser.error(f"--prefill ({cfg.prefill}) must be at least --seq-len ({cfg.seq_len}) and below "
-                     f"--env-steps ({cfg.env_steps})")
-    if cfg.horizon + 1 > cfg.window:
-        parser.error(f"--horizon ({cfg.horizon}) must be below --window ({cfg.window}): the translator reads "
-                     "at most --window latent states")
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        parser.error("--device cuda asked for, but torch sees no CUDA device")
+    for f in dataclasses.fields(Config):  # every count is positive
+        if f.type is int and f.name not in ("seed", "layout_seed") and getattr(cfg, f.name) <= 0:
+            parser.error(f"--{f.name.replace('_', '-')} must be positive, got {getattr(cfg, f.name)}")
+    checks = [(cfg.d_model % cfg.heads == 0, f"--d-model ({cfg.d_model}) must be divisible by --heads ({cfg.heads})"),
+              (cfg.max_tokens >= 3, "--max-tokens must be at least 3 (BOS, one word, EOS)"),
+              (0 <= cfg.unimix < 1 and 0 <= cfg.dropout < 1, "--unimix and --dropout must lie in [0, 1)"),
+              (cfg.explore_steps >= cfg.seq_len, f"--explore-steps must be at least --seq-len ({cfg.seq_len})"),
+              (cfg.env == "babyai" or cfg.goal is None, "--goal is for --env babyai; the others train on their reward"),
+              (cfg.env == "babyai" or cfg.seq_len <= cfg.prefill < cfg.env_steps,
+               f"--prefill ({cfg.prefill}) must be at least --seq-len and below --env-steps ({cfg.env_steps})"),
+              (cfg.horizon < cfg.window, f"--horizon ({cfg.horizon}) must be below --window ({cfg.window}): the "
+                                         "translator reads at most --window latent states"),
+              (not cfg.device.startswith("cuda") or torch.cuda.is_available(), "--device cuda: torch sees no GPU")]
+    for ok, message in checks:
+        if not ok:
+            parser.error(message)
     return cfg
+
 
 
 # =========================================================================================================
@@ -689,10 +677,6 @@ def explore(env, steps, rng, rewarded, desc="explore"):
                 bar.update(1)
             episodes.append(finish_episode(ep))
     return episodes
-
-def stack_episodes(episodes):
-    """Equal-length episodes -> dict of arrays (E, L, ...)."""
-    return {k: np.stack([ep[k] for ep in episodes]) for k in episodes[0]}
 
 class Replay:
     """Flat arrays of steps in arrival order, filled whole episodes at a time (the keys above). The arrays
@@ -1246,15 +1230,14 @@ def tvd_summary(final):
     return (f"final mean TVD {final['mean_tvd']:.3f} (a perfect model with as many plans: {final['floor_tvd']:.3f}; "
             f"pooled over all plans {final['pooled_tvd']:.3f}), evaluation return {final['return']:.2f}")
 
-
 # =========================================================================================================
-# 10. Experiments: one table row per environment, the BabyAI phases (Section 6.1.2), the online loop
+# 10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main()
 # =========================================================================================================
 
 @dataclass
 class EnvSpec:
     """What the method needs of an environment. Online ones train on their task reward (Algorithm 1 with
-    acting); the others explore reward-free, then learn language goals (Algorithm 2)."""
+    acting); the others explore reward-free, then learn language goals (Section 6.1.2, Algorithm 2)."""
     make: Callable  # cfg -> a gymnasium env whose info["narrator_state"] the narrator reads
     narrate: Callable  # narrator states (L, ...) of consecutive steps -> one sentence
     vocab: narrators.Vocab
@@ -1263,6 +1246,7 @@ class EnvSpec:
     online: bool = False
     evaluate: Callable = None  # online: (eval env, wm, actor, cfg, seed) -> a metric row
     summary: Callable = None  # online: the final metric row -> the last line a run prints
+
 
 ENVS = {
     "babyai": EnvSpec(make=lambda cfg: envs.make_env("babyai", cfg.layout_seed), narrate=narrators.narrate_babyai,
@@ -1275,72 +1259,160 @@ ENVS = {
 }
 RESUME = "resume.pt"  # the training state a killed run goes on from, removed when the run finishes
 
+
+def run_files(spec: EnvSpec):
+    """(final checkpoint, metric lines, loss plot) of a run directory, and the settings it must match."""
+    return (("somniloquy.pt", "metrics.jsonl", "tvd.png", ONLINE_KEYS) if spec.online
+            else ("world_model.pt", "wm_metrics.jsonl", "wm_losses.png", WORLD_MODEL_KEYS))
+
+
 def make_world_model(spec: EnvSpec, env, cfg: Config):
     return WorldModel(spec.obs_pair, env.observation_space, env.action_space.n, spec.vocab, cfg).to(cfg.device)
 
-def train_world_model(cfg: Config, spec: EnvSpec, env, run_dir, state=None):
-    """Section 6.1.2, first half: explore reward-free, then Algorithm 1 lines 9-21 on that fixed replay.
-    ``state``: a checkpoint of an interrupted run to go on from. Returns the model and its final checkpoint."""
-    rng, log = np.random.default_rng(cfg.seed), MetricLog(os.path.join(run_dir, "wm_metrics.jsonl"))
-    replay, replay_path, t0 = Replay(), os.path.join(run_dir, "replay.npz"), time.time()
-    if state is None:
-        for ep in explore(env, cfg.explore_steps, rng, rewarded=False):
-            replay.add_episode(ep)
-        np.savez_compressed(replay_path, **replay.flat)  # for resuming and for the extrinsic baseline
-    else:
-        replay.add_episode(dict(np.load(replay_path)))
-    explore_s = state["explore_s"] if state else time.time() - t0
-    wm = make_world_model(spec, env, cfg)
-    opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
-    first = restore_training(state, wm, opt, rng, log)["update"] + 1 if state else 1
-    t1 = time.time() - (state["train_s"] if state else 0.0)
-    bar = tqdm(range(first, cfg.updates + 1), desc="world model", unit="upd", dynamic_ncols=True)
-    for update in bar:
-        metrics, _, _ = train_step(wm, opt, replay, spec.narrate, cfg, rng)
-        if update % cfg.log_every == 0 or update == cfg.updates:
-            row = log.write({"update": update, **metrics, "time_s": time.time() - t1})
-            bar.set_postfix(pred=row["loss/pred"], trans=row["loss/trans"], dyn=row["loss/dyn"])
-        if update % cfg.checkpoint_every == 0 and update < cfg.updates:
-            save_atomic({**training_state(cfg, WORLD_MODEL_KEYS, wm, opt, rng, log), "update": update,
-                         "explore_s": explore_s, "train_s": time.time() - t1}, os.path.join(run_dir, RESUME))
-    train_s = time.time() - t1
-    plot_curves(log.rows, "update", [(k, [(k, "-", None)], None) for k in log.rows[0] if k.startswith("loss/")],
-                os.path.join(run_dir, "wm_losses.png"))
-    ckpt = {"settings": settings_of(cfg, WORLD_MODEL_KEYS), "state_dict": wm.state_dict(), "vocab": wm.vocab.words,
-            "timing": {"explore_s": round(explore_s, 1), "train_s": round(train_s, 1),
-                       "updates_per_s": round(cfg.updates / train_s, 2)}}
-    save_final(ckpt, os.path.join(run_dir, "world_model.pt"))  # saved before the report, which a rerun redoes
-    print(f"saved {os.path.join(run_dir, 'world_model.pt')}; exploration {explore_s:.0f} s, training {train_s:.0f} s")
-    return wm, ckpt
 
-def world_model_phase(cfg: Config, spec: EnvSpec, run_dir):
-    """Train (or reuse, or go on with) the reward-free world model, and report its translations."""
-    env = spec.make(cfg)
-    found, path = find_run(cfg, run_dir, "world_model.pt", WORLD_MODEL_KEYS)
-    if found == "finished":
-        wm, ckpt, cfg = load_world_model(path, cfg, spec, env, adopt=bool(cfg.world_model))
-        print(f"reusing the world model in {path}" + ("" if cfg.world_model else " (pass --retrain to train a new one)"))
+class Run:
+    """Everything Algorithm 1 trains and keeps: world model + translator, optimiser, actor-critic (online),
+    replay, counters, generators; fresh, or restored from the checkpoint of an interrupted run."""
+
+    def __init__(self, cfg: Config, spec: EnvSpec, run_dir, state=None):
+        self.cfg, self.spec, self.run_dir, self.keys = cfg, spec, run_dir, run_files(spec)[3]
+        self.env, self.eval_env = spec.make(cfg), spec.make(cfg)  # evaluation plays its own env
+        self.wm = make_world_model(spec, self.env, cfg)
+        self.ac = ActorCritic(self.wm.feat_size, self.wm.actions, cfg).to(cfg.device) if spec.online else None
+        self.opt = torch.optim.Adam(self.wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
+        self.rng, self.replay = np.random.default_rng(cfg.seed), Replay()
+        self.log = MetricLog(os.path.join(run_dir, run_files(spec)[1]))
+        self.total = (cfg.env_steps - cfg.prefill) // cfg.train_every if spec.online else cfg.updates
+        if state is None:  # line 3 with a uniform-random policy: the online prefill, or BabyAI's whole data
+            t0, steps = time.time(), cfg.prefill if spec.online else cfg.explore_steps
+            self.env.reset(seed=cfg.seed)  # seeds the env's own generator (teleports); later resets go on
+            for ep in explore(self.env, steps, self.rng, rewarded=spec.online, desc="prefill" if spec.online else "explore"):
+                self.replay.add_episode(ep)
+            self.step, self.updates, self.returns, self.explore_s, self.train_s = steps, 0, [], time.time() - t0, 0.0
+            if not spec.online:
+                np.savez_compressed(os.path.join(run_dir, "replay.npz"), **self.replay.flat)  # extrinsic baseline
+        else:
+            restore_training(state, self.wm, self.opt, self.rng, self.log)
+            for ep in (state["replay"], state["episode"]):  # the episode in progress was cut where it stopped
+                if ep is not None:
+                    self.replay.add_episode(ep)
+            for key in ("step", "updates", "returns", "explore_s", "train_s"):
+                setattr(self, key, state[key])
+            if spec.online:
+                self.ac.load_training_state(state["ac"])
+                self.env.reset(seed=cfg.seed + 1_000_003 * self.step)  # a new episode, outcomes seeded from here
+        self.filter, self.episode = PosteriorFilter(self.wm), None
+        if spec.online:
+            self.new_episode(*self.env.reset())
+
+    def new_episode(self, obs, info):
+        self.filter.reset(obs)
+        self.episode, self.episode_return = start_episode(obs, info, rewarded=self.spec.online), 0.0
+
+    def act(self):
+        """Lines 3-7: act from the posterior of the real state, step the env, store the transition."""
+        action = int(self.ac.actor.sample(self.filter.feat))
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        record_step(self.episode, obs, action, reward, terminated, info)
+        self.filter.step(obs, action)
+        self.step, self.episode_return = self.step + 1, self.episode_return + reward
+        if terminated or truncated:
+            self.replay.add_episode(finish_episode(self.episode))
+            self.returns.append(self.episode_return)
+            self.new_episode(*self.env.reset())
+
+    def update(self):
+        """Lines 9-20; online, then the actor-critic in imagination from the batch's posterior states."""
+        metrics, feat, is_terminal = train_step(self.wm, self.opt, self.replay, self.spec.narrate, self.cfg, self.rng)
+        if self.ac is not None:
+            metrics.update(actor_critic_from_replay(self.wm, self.ac, feat, is_terminal, self.cfg.horizon))
+            metrics["train_return"] = float(np.mean(self.returns[-20:])) if self.returns else None
+        return metrics
+
+    def evaluate(self):
+        self.wm.eval()  # no translator dropout while evaluating
+        row = self.spec.evaluate(self.eval_env, self.wm, self.ac.actor, self.cfg, seed=(self.cfg.seed, 1, self.step))
+        self.wm.train()
+        return row
+
+    def checkpoint(self):
+        save_atomic({**training_state(self.cfg, self.keys, self.wm, self.opt, self.rng, self.log),
+                     "replay": self.replay.flat, "episode": self.episode and finish_episode(self.episode), "step": self.step,
+                     "updates": self.updates, "returns": self.returns, "explore_s": self.explore_s,
+                     "train_s": self.train_s, **({"ac": self.ac.training_state()} if self.ac else {})},
+                    os.path.join(self.run_dir, RESUME))
+
+
+def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
+    """Algorithm 1 for every environment. After the random data of ``Run``, online environments act one env
+    step at a time with the current policy (lines 2-8) and update every ``train_every`` steps; BabyAI never
+    acts (Section 6.1.2) and only updates. An update trains world model + translator (lines 9-20), online
+    also the actor-critic; online, every ``tvd_every`` env steps the environment's evaluation.
+    Returns the model, its final checkpoint and the checkpoint's path."""
+    run = Run(cfg, spec, run_dir, state)
+    start = time.time() - run.train_s
+    bar = tqdm(total=run.total, initial=run.updates, desc="online" if spec.online else "world model", unit="upd",
+               dynamic_ncols=True)
+    while run.updates < run.total:
+        if spec.online:
+            run.act()
+        due = not spec.online or run.step % cfg.train_every == 0
+        if due:
+            run.updates += 1
+            metrics = run.update()
+            bar.update(1)
+            if run.updates % cfg.log_every == 0 or run.updates == run.total:
+                row = run.log.write({"env_steps": run.step, "updates": run.updates, **metrics,
+                                     "time_s": time.time() - start})
+                bar.set_postfix(pred=row["loss/pred"], trans=row["loss/trans"])
+        if spec.online and (run.step % cfg.tvd_every == 0 or run.updates == run.total):
+            row = run.log.write({"env_steps": run.step, "updates": run.updates, **run.evaluate(),
+                                 "time_s": time.time() - start})
+            bar.set_postfix(tvd=row["mean_tvd"], ret=row["return"])
+        if due and run.updates % cfg.checkpoint_every == 0 and run.updates < run.total:
+            run.train_s = time.time() - start
+            run.checkpoint()
+    bar.close()
+    final, _, plot_name, keys = run_files(spec)
+    evals = [r for r in run.log.rows if "return" in r]
+    if spec.online:  # the paper's Figure 3, for this run
+        plot_curves(evals, "env_steps", [("TVD", [("mean_tvd", "o-", "mean TVD (per start state)"),
+                                                  ("pooled_tvd", "s-", "pooled over all plans"),
+                                                  ("floor_tvd", "k--", "perfect model, same plans")], (0, 1)),
+                                         ("evaluation return", [("return", "o-", None)], (-0.05, 1.05))],
+                    os.path.join(run_dir, plot_name), f"translation gradients {'detached' if cfg.detach_translator else 'on'}")
     else:
-        os.makedirs(run_dir, exist_ok=True)
-        wm, ckpt = train_world_model(cfg, spec, env, run_dir, path if found == "resume" else None)
-        path = os.path.join(run_dir, "world_model.pt")
+        plot_curves(run.log.rows, "updates", [(k, [(k, "-", None)], None) for k in run.log.rows[0] if k.startswith("loss/")],
+                    os.path.join(run_dir, plot_name))
+    train_s = time.time() - start
+    ckpt = {"settings": settings_of(cfg, keys), "state_dict": run.wm.state_dict(), "vocab": run.wm.vocab.words,
+            "history": evals, "timing": {"explore_s": round(run.explore_s, 1), "train_s": round(train_s, 1),
+                                         "updates_per_s": round(run.total / train_s, 2)},
+            **({"actor": run.ac.actor.state_dict(), "critic": run.ac.critic.state_dict()} if run.ac else {})}
+    save_final(ckpt, os.path.join(run_dir, final))  # before any report, which a rerun redoes
+    print(f"saved {os.path.join(run_dir, final)}; random data {run.explore_s:.0f} s, training {train_s:.0f} s")
+    return run.wm, ckpt, os.path.join(run_dir, final)
+
+
+def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
+    """How well the reward-free world model translates held-out windows (measured once, kept in the checkpoint)."""
     if "report" not in ckpt:
-        heldout_rng = np.random.default_rng(cfg.seed + 10_000)  # other actions than the training data
-        heldout = stack_episodes([ep for ep in explore(env, 64 * 64, heldout_rng, rewarded=False, desc="held-out")
-                                  if len(ep["is_first"]) == env.max_steps + 1])
+        env, heldout_rng = spec.make(cfg), np.random.default_rng(cfg.seed + 10_000)  # other actions than training's
+        episodes = [ep for ep in explore(env, 64 * 64, heldout_rng, rewarded=False, desc="held-out")
+                    if len(ep["is_first"]) == env.max_steps + 1]
+        heldout = {k: np.stack([ep[k] for ep in episodes]) for k in episodes[0]}  # (E, T, ...)
         ckpt["report"] = {**evaluate_translation(wm, heldout, spec.narrate, cfg, heldout_rng), **ckpt["timing"]}
         save_atomic(ckpt, path)
         with open(os.path.join(os.path.dirname(path), "wm_report.json"), "w") as f:
             json.dump(ckpt["report"], f, indent=2)
     report = ckpt["report"]
-    for name in ("posterior", "prior"):
+    for name, what in (("posterior", "posterior latents"), ("prior", "imagined latents (open loop)")):
         for ex in report[name]["examples"][:2]:
             print(f"  [{name}] narration:   {ex['narration']}\n  [{name}] translation: {ex['translation']}")
     for name, what in (("posterior", "posterior latents"), ("prior", "imagined latents (open loop)")):
-        r = report[name]
-        print(f"translation exact match {100 * r['exact_match']:.1f}%, BLEU-4 {r['bleu4']:.2f} "
+        print(f"translation exact match {100 * report[name]['exact_match']:.1f}%, BLEU-4 {report[name]['bleu4']:.2f} "
               f"on {report['windows']} held-out windows, {what}")
-    return wm.eval().requires_grad_(False), cfg, path
+
 
 def goal_reward(cfg: Config, wm, goal_obj, wm_path, rng):
     """The reward function (wm, feats, goal_ids) -> reward, cont that ``--reward`` names."""
@@ -1351,22 +1423,27 @@ def goal_reward(cfg: Config, wm, goal_obj, wm_path, rng):
     print(f"extrinsic reward head trained on {replay_path} (goal test true on {100 * rate:.2f}% of steps)")
     return functools.partial(extrinsic_reward, head)
 
-def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path, rng):
+
+def goal_reached(info, goal_obj):
+    return envs.babyai_goal_reached(info["narrator_state"], *goal_obj)
+
+
+def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
     """Section 6.1.2, second half (Algorithm 2): a fresh actor-critic for one goal, trained only inside the
     frozen world model, evaluated in the real environment every ``eval_every`` updates."""
     out_dir = os.path.join(os.path.dirname(wm_path), f"policy-{cfg.goal.replace(' ', '_')}-{cfg.reward}")
     os.makedirs(out_dir, exist_ok=True)
     goal_ids = torch.tensor(wm.vocab.encode(cfg.goal)[1:-1], device=cfg.device)
-    reward_fn = goal_reward(cfg, wm, goal_obj, wm_path, rng)
+    reward_fn = goal_reward(cfg, wm, goal_obj, wm_path, np.random.default_rng(cfg.seed))
     ac = ActorCritic(wm.feat_size, wm.actions, cfg).to(cfg.device)
-    env, eval_env = spec.make(cfg), spec.make(cfg)  # evaluation never touches what training uses
+    env, eval_env = spec.make(cfg), spec.make(cfg)  # evaluation plays its own env
     obs0, _ = env.reset()
     log, start = MetricLog(os.path.join(out_dir, "policy_metrics.jsonl")), time.time()
     bar = tqdm(range(1, cfg.policy_updates + 1), desc=f"policy ({cfg.reward})", unit="upd", dynamic_ncols=True)
     for update in bar:
         h, z = start_state(wm, obs0, cfg.imag_batch)  # (B, D), (B, S*K)
-        feats, actions = wm.rssm.imagine(h, z, cfg.horizon, ac.actor.sample)  # (B, L+1, F), (B, L)  line 3
-        reward, cont = reward_fn(wm, feats, goal_ids)  # (B, L+1) each                                lines 4-13
+        feats, actions = wm.rssm.imagine(h, z, cfg.horizon, ac.actor.sample)  # (B, L+1, F), (B, L)   line 3
+        reward, cont = reward_fn(wm, feats, goal_ids)  # (B, L+1) each                                 lines 4-13
         row = {"update": update, "modelled_success": float((reward > 0.5).any(1).float().mean()),  # Figure 4
                **ac.update(feats, actions, reward, cont)}  # line 14
         if update % cfg.eval_every == 0 or update == cfg.policy_updates:
@@ -1374,12 +1451,11 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path, rng):
                                                   seed=(cfg.seed, 1, update))
             bar.set_postfix(modelled=row["modelled_success"], real=f"{row['real_success']}/{cfg.eval_episodes}")
         log.write({**row, "time_s": time.time() - start})
-    plot_curves(log.rows, "update", [("success rate", [("modelled_success", "-", "modelled"),
-                                                       ("real_success", "o-", "real")], (-0.05, 1.05))],
-                os.path.join(out_dir, "success.png"), f"{cfg.goal} ({cfg.reward})", scale={"real_success": cfg.eval_episodes})
-    plans = evaluate_plans(eval_env, wm, ac.actor, spec.narrate, cfg.horizon,
-                           functools.partial(plan_lengths_from_goal, goal_ids=goal_ids), seed=(cfg.seed, 2),
-                           real_end=functools.partial(goal_reached, goal_obj=goal_obj))
+    plot_curves(log.rows, "update", [("success rate", [("modelled_success", "-", "modelled"), ("real_success", "o-",
+                "real")], (-0.05, 1.05))], os.path.join(out_dir, "success.png"), f"{cfg.goal} ({cfg.reward})",
+                scale={"real_success": cfg.eval_episodes})
+    plans = evaluate_plans(eval_env, wm, ac.actor, spec.narrate, cfg.horizon, functools.partial(
+        plan_lengths_from_goal, goal_ids=goal_ids), seed=(cfg.seed, 2), real_end=functools.partial(goal_reached, goal_obj=goal_obj))
     real = log.rows[-1]["real_success"]
     report = {"goal": cfg.goal, "reward": cfg.reward, "real_success": real, "episodes": cfg.eval_episodes,
               "first_full_success_update": next((r["update"] for r in log.rows
@@ -1395,127 +1471,23 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path, rng):
     print(f"real success {real}/{cfg.eval_episodes}")
     return report
 
-def goal_reached(info, goal_obj):
-    return envs.babyai_goal_reached(info["narrator_state"], *goal_obj)
 
-class OnlineRun:
-    """The state of online training: world model + translator, actor-critic, replay, counters, generators;
-    fresh, or restored from the checkpoint of an interrupted run."""
-
-    def __init__(self, cfg: Config, spec: EnvSpec, run_dir, state=None):
-        self.cfg, self.spec, self.run_dir = cfg, spec, run_dir
-        self.env, self.eval_env = spec.make(cfg), spec.make(cfg)  # evaluation plays its own env
-        self.wm = make_world_model(spec, self.env, cfg)
-        self.ac = ActorCritic(self.wm.feat_size, self.wm.actions, cfg).to(cfg.device)
-        self.opt = torch.optim.Adam(self.wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
-        self.rng, self.log, self.replay = np.random.default_rng(cfg.seed), MetricLog(os.path.join(run_dir, "metrics.jsonl")), Replay()
-        if state is None:
-            self.env.reset(seed=cfg.seed)  # seeds the env's own generator (teleport outcomes); later resets go on
-            for ep in explore(self.env, cfg.prefill, self.rng, rewarded=True, desc="prefill"):
-                self.replay.add_episode(ep)
-            self.step, self.updates, self.returns, self.train_s = cfg.prefill, 0, [], 0.0
-        else:
-            counters = restore_training(state, self.wm, self.opt, self.rng, self.log)
-            self.ac.load_training_state(state["ac"])
-            for ep in (state["replay"], state["episode"]):  # the episode in progress, cut where it stopped
-                self.replay.add_episode(ep)
-            self.step, self.updates, self.returns, self.train_s = (counters[k] for k in ("step", "updates", "returns", "train_s"))
-            self.env.reset(seed=cfg.seed + 1_000_003 * self.step)  # a new episode, outcomes seeded from here
-        self.filter = PosteriorFilter(self.wm)
-        self.new_episode(*self.env.reset())
-
-    def new_episode(self, obs, info):
-        self.filter.reset(obs)
-        self.episode, self.episode_return = start_episode(obs, info, rewarded=True), 0.0
-
-    def act(self):
-        """Lines 3-7: act from the posterior of the real state, step the env, store the transition."""
-        action = int(self.ac.actor.sample(self.filter.feat))
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        record_step(self.episode, obs, action, reward, terminated, info)
-        self.filter.step(obs, action)
-        self.episode_return += reward
-        if terminated or truncated:
-            self.replay.add_episode(finish_episode(self.episode))
-            self.returns.append(self.episode_return)
-            self.new_episode(*self.env.reset())
-
-    def update(self):
-        """Lines 9-20, then the actor-critic in imagination from the batch's posterior states."""
-        metrics, feat, is_terminal = train_step(self.wm, self.opt, self.replay, self.spec.narrate, self.cfg, self.rng)
-        return {**metrics, **actor_critic_from_replay(self.wm, self.ac, feat, is_terminal, self.cfg.horizon)}
-
-    def evaluate(self):
-        self.wm.eval()  # no translator dropout while evaluating
-        row = self.spec.evaluate(self.eval_env, self.wm, self.ac.actor, self.cfg, seed=(self.cfg.seed, 1, self.step))
-        self.wm.train()
-        return row
-
-    def checkpoint(self, elapsed):
-        save_atomic({**training_state(self.cfg, ONLINE_KEYS, self.wm, self.opt, self.rng, self.log),
-                     "ac": self.ac.training_state(), "replay": self.replay.flat, "episode": finish_episode(self.episode),
-                     "step": self.step, "updates": self.updates, "returns": self.returns, "train_s": elapsed},
-                    os.path.join(self.run_dir, RESUME))
-
-def train_online(cfg: Config, spec: EnvSpec, run_dir):
-    """DreamerV3's online loop with Somniloquy's translator (Algorithm 1): a random prefill, then act with the
-    current policy, and every ``train_every`` env steps update the world model + translator and the
-    actor-critic; every ``tvd_every`` env steps, the environment's evaluation."""
-    found, path = find_run(cfg, run_dir, "somniloquy.pt", ONLINE_KEYS)
-    if found == "finished":
-        env = spec.make(cfg)
-        wm, ckpt, cfg = load_world_model(path, cfg, spec, env, adopt=bool(cfg.world_model), keys=ONLINE_KEYS)
-        actor = Actor(wm.feat_size, wm.actions, cfg.hidden).to(cfg.device)
-        actor.load_state_dict(ckpt["actor"])
-        print(f"reusing the trained run in {path}" + ("" if cfg.world_model else " (pass --retrain to train anew)"))
-        return final_report(cfg, spec, env, wm.eval().requires_grad_(False), actor, os.path.dirname(path))
-    os.makedirs(run_dir, exist_ok=True)
-    run = OnlineRun(cfg, spec, run_dir, path if found == "resume" else None)
-    start = time.time() - run.train_s
-    bar = tqdm(total=cfg.env_steps, initial=run.step, desc="online", unit="step", dynamic_ncols=True)
-    while run.step < cfg.env_steps:
-        run.step += 1
-        run.act()
-        bar.update(1)
-        if run.step % cfg.train_every == 0:
-            run.updates += 1
-            metrics = run.update()
-            if run.updates % cfg.log_every == 0:
-                run.log.write({"env_steps": run.step, "updates": run.updates, **metrics, "time_s": time.time() - start,
-                               "train_return": float(np.mean(run.returns[-20:])) if run.returns else None})
-        if run.step % cfg.tvd_every == 0 or run.step == cfg.env_steps:
-            row = run.log.write({"env_steps": run.step, "updates": run.updates, **run.evaluate(),
-                                 "time_s": time.time() - start})
-            bar.set_postfix(tvd=row["mean_tvd"], ret=row["return"])
-        if run.step % cfg.train_every == 0 and run.updates % cfg.checkpoint_every == 0 and run.step < cfg.env_steps:
-            run.checkpoint(time.time() - start)
-    bar.close()
-    history = [r for r in run.log.rows if "mean_tvd" in r]
-    plot_curves(history, "env_steps", [("TVD", [("mean_tvd", "o-", "mean TVD (per start state)"),
-                                                ("pooled_tvd", "s-", "pooled over all plans"),
-                                                ("floor_tvd", "k--", "perfect model, same plans")], (0, 1)),
-                                       ("evaluation return", [("return", "o-", None)], (-0.05, 1.05))],
-                os.path.join(run_dir, "tvd.png"), f"translation gradients {'detached' if cfg.detach_translator else 'on'}")
-    ckpt = {"settings": settings_of(cfg, ONLINE_KEYS), "state_dict": run.wm.state_dict(), "vocab": run.wm.vocab.words,
-            "actor": run.ac.actor.state_dict(), "critic": run.ac.critic.state_dict(), "history": history,
-            "train_s": round(time.time() - start, 1)}
-    save_final(ckpt, os.path.join(run_dir, "somniloquy.pt"))
-    print(f"saved {os.path.join(run_dir, 'somniloquy.pt')}; online training {ckpt['train_s']:.0f} s")
-    return final_report(cfg, spec, run.eval_env, run.wm.eval().requires_grad_(False), run.ac.actor, run_dir, history[-1])
-
-def final_report(cfg: Config, spec: EnvSpec, env, wm, actor, run_dir, final=None):
-    """The last evaluation (rerun when a saved run is reused), the plan-translation BLEU-4, the summary."""
-    final = final or spec.evaluate(env, wm, actor, cfg, seed=(cfg.seed, 1, cfg.env_steps))
-    plans = evaluate_plans(env, wm, actor, spec.narrate, cfg.horizon, plan_lengths_from_continue,
-                           seed=(cfg.seed, 2), episodes=3)
+def online_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
+    """The environment's evaluation (rerun, from the same seed as the last one in training), the plan-
+    translation BLEU-4 of plans vs their execution, the summary line."""
+    env, actor = spec.make(cfg), Actor(wm.feat_size, wm.actions, cfg.hidden).to(cfg.device)
+    actor.load_state_dict(ckpt["actor"])
+    final = spec.evaluate(env, wm, actor, cfg, seed=(cfg.seed, 1, ckpt["history"][-1]["env_steps"]))
+    plans = evaluate_plans(env, wm, actor, spec.narrate, cfg.horizon, plan_lengths_from_continue, seed=(cfg.seed, 2),
+                           episodes=3)
     report = {**final, "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plans}
-    with open(os.path.join(run_dir, "report.json"), "w") as f:
+    with open(os.path.join(os.path.dirname(path), "report.json"), "w") as f:
         json.dump(report, f, indent=2)
     print_plans(plans[:4], "(stochastic: they may differ)")
     print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (informative: outcomes are random); report.json, "
-          f"metrics.jsonl and tvd.png in {run_dir}")
+          f"metrics.jsonl and tvd.png in {os.path.dirname(path)}")
     print(spec.summary(final))
-    return report
+
 
 def check_goal(cfg: Config, spec: EnvSpec):
     """The goal normalised to the narrator's words, or a one-line error naming the goals on offer."""
@@ -1526,8 +1498,10 @@ def check_goal(cfg: Config, spec: EnvSpec):
     said = "--goal is empty" if not goal else f"the narrator can never say {goal!r} in layout {cfg.layout_seed}"
     return None, f"error: {said}; this layout offers: {', '.join(offered)}"
 
+
 def interrupted(signum, frame):
     raise KeyboardInterrupt  # SIGTERM ends a run the way Ctrl-C does
+
 
 def main(argv=None):
     cfg = parse_config(argv)
@@ -1545,12 +1519,21 @@ def main(argv=None):
     torch.manual_seed(cfg.seed)
     signal.signal(signal.SIGTERM, interrupted)
     try:
+        found, path = find_run(cfg, run_dir, *run_files(spec)[::3])
+        if found == "finished":
+            wm, ckpt, cfg = load_world_model(path, cfg, spec, adopt=bool(cfg.world_model), keys=run_files(spec)[3])
+            print(f"reusing {'the trained run' if spec.online else 'the world model'} in {path}"
+                  + ("" if cfg.world_model else " (pass --retrain to train anew)"))
+        else:
+            os.makedirs(run_dir, exist_ok=True)
+            wm, ckpt, path = train(cfg, spec, run_dir, path if found == "resume" else None)
+        wm.eval().requires_grad_(False)
         if spec.online:
-            train_online(cfg, spec, run_dir)
-            return 0
-        wm, cfg, wm_path = world_model_phase(cfg, spec, run_dir)
-        if cfg.goal is not None:
-            policy_phase(wm, cfg, spec, narrators.parse_babyai_goal(cfg.goal), wm_path, np.random.default_rng(cfg.seed))
+            online_report(cfg, spec, wm, ckpt, path)
+        else:
+            world_model_report(cfg, spec, wm, ckpt, path)
+            if cfg.goal is not None:
+                policy_phase(wm, cfg, spec, narrators.parse_babyai_goal(cfg.goal), path)
     except CheckpointMismatch as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -1560,6 +1543,7 @@ def main(argv=None):
                                    if os.path.exists(resume) else "no checkpoint was written yet"), file=sys.stderr)
         return 130
     return 0
+
 
 
 # =========================================================================================================
@@ -1638,7 +1622,7 @@ def settings_diff(saved, cfg: Config, keys):
     return [f"--{k.replace('_', '-')} {saved.get(k)!r} (asked {getattr(cfg, k)!r})" for k in keys
             if saved.get(k) != getattr(cfg, k)]
 
-def load_world_model(path, cfg: Config, spec: EnvSpec, env, adopt=False, keys=WORLD_MODEL_KEYS):
+def load_world_model(path, cfg: Config, spec: EnvSpec, adopt=False, keys=WORLD_MODEL_KEYS):
     """Load a finished model. One trained with other settings (``keys``) is refused, unless ``adopt`` (an
     explicitly named checkpoint): then its settings replace cfg's, and only another environment or layout is
     refused. Returns the model, the checkpoint and the config in force."""
@@ -1648,7 +1632,7 @@ def load_world_model(path, cfg: Config, spec: EnvSpec, env, adopt=False, keys=WO
         raise CheckpointMismatch(f"{path} was trained with other settings: " + ", ".join(diff)
                                  + ("" if adopt else ". Pass --retrain to replace it or --run-dir to keep both."))
     cfg = dataclasses.replace(cfg, **ckpt["settings"])
-    wm = make_world_model(spec, env, cfg)
+    wm = make_world_model(spec, spec.make(cfg), cfg)
     wm.load_state_dict(ckpt["state_dict"])
     return wm, ckpt, cfg
 

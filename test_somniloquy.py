@@ -316,7 +316,7 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
     for name in ("world_model.pt", "wm_metrics.jsonl", "wm_losses.png", "wm_report.json"):
         assert os.path.exists(os.path.join(run_dir, name))
     lines = open(os.path.join(run_dir, "wm_metrics.jsonl")).read().splitlines()
-    assert [json.loads(line)["update"] for line in lines] == [2, 4]
+    assert [json.loads(line)["updates"] for line in lines] == [2, 4]
     again = run_cli(*TINY, "--run-dir", run_dir, cwd=tmp_path)
     assert again.returncode == 0 and "reusing the world model" in again.stdout
     goal = run_cli(*TINY, *TINY_POLICY, "--goal", "go to the blue ball", "--run-dir", run_dir, cwd=tmp_path)
@@ -777,7 +777,7 @@ def test_evaluation_settings_leave_the_training_run_untouched(tmp_path):
 def test_evaluation_plays_its_own_env_and_leaves_the_training_episode_alone(tmp_path):
     torch.manual_seed(0)
     cfg = tiny_config(*TINY_TELEPORT)
-    run = S.OnlineRun(cfg, S.ENVS["teleport"], str(tmp_path))
+    run = S.Run(cfg, S.ENVS["teleport"], str(tmp_path))
     assert run.eval_env is not run.env
     for _ in range(5):
         run.act()
@@ -826,7 +826,7 @@ def test_killed_runs_go_on_from_their_last_checkpoint(tmp_path):
         assert again.returncode == 0 and "going on from" in again.stdout, again.stderr
         assert not os.path.exists(os.path.join(killed, "resume.pt"))  # a finished run leaves no resume state
         a, b = metric_rows(os.path.join(whole, metrics)), metric_rows(os.path.join(killed, metrics))
-        counters = [{k: r[k] for k in ("update", "env_steps", "updates") if k in r} for r in a]
-        assert counters == [{k: r[k] for k in ("update", "env_steps", "updates") if k in r} for r in b]
+        counters = [{k: r[k] for k in ("env_steps", "updates") if k in r} for r in a]
+        assert counters == [{k: r[k] for k in ("env_steps", "updates") if k in r} for r in b]
         if name == "bb":  # a fixed replay and every generator restored: the very same run
             assert a == b
