@@ -13,6 +13,7 @@ benchmark/world_model.py (whose run trained the shared world model), about 40 mi
 """
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -26,6 +27,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import envs  # noqa: E402
+import narrators  # noqa: E402
 import somniloquy as S  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
@@ -44,27 +46,55 @@ def run_policy(wm_path, goal, method):
     return {"goal": goal, "method": method, "wall_s": round(wall, 1), "real_success": report["real_success"],
             "first_full_success_update": report["first_full_success_update"],
             "plan_bleu4": round(report["plan_bleu4"], 3),
-            "plan_bleu4_executed": round(report["plan_bleu4_executed"], 3), "plans": report["plans"],
+            "plan_bleu4_executed": round(executed_steps_bleu(wm_path, goal, out_dir), 3), "plans": report["plans"],
             "modelled": [r["modelled_success"] for r in rows],
             "real": [(r["update"], r["real_success"]) for r in rows if "real_success" in r]}
+
+
+@torch.no_grad()
+def executed_steps_bleu(wm_path, goal, out_dir):
+    """Research-only, the stricter plan score: the run's own plan evaluation (``S.evaluate_plans``, same seed,
+    same plans) scores each plan's translation up to the model's predicted end against the narration of its
+    execution; here the translation of only the steps executed before the mission ended is scored instead,
+    which also counts a goal reached one step earlier than the model expected as a miss."""
+    spec = S.ENVS["babyai"]
+    wm, _, cfg = S.load_world_model(wm_path, S.parse_config([]), spec, adopt=True)
+    wm.eval().requires_grad_(False)
+    actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
+    actor.load_state_dict(torch.load(os.path.join(out_dir, "policy.pt"), weights_only=False)["actor"])
+    goal_ids, goal_obj = torch.tensor(wm.vocab.encode(goal)[1:-1]), narrators.parse_babyai_goal(goal)
+    imagined = []
+
+    def plan_lengths(wm, feats):  # the evaluator's own end of a plan, keeping each plan's latents
+        imagined.append(feats)
+        return S.plan_lengths_from_goal(wm, feats, goal_ids)
+
+    plans = S.evaluate_plans(spec.make(cfg), wm, actor, spec.narrate, cfg.horizon, plan_lengths, seed=(cfg.seed, 2),
+                             real_end=functools.partial(S.goal_reached, goal_obj=goal_obj))
+    scores = []
+    for plan, feats in zip(plans, imagined):
+        n = plan["steps"] + 1  # the latent states of the steps executed
+        said = wm.vocab.decode(wm.translator.greedy(feats[:, :n], torch.tensor([n]))[0])
+        scores.append(S.sentence_bleu4(said, plan["narration"]))
+    return float(np.mean(scores))
 
 
 def decode_time(wm_path, repeats=5):
     """One batched greedy decode of all 64 x 31 prefixes, for a fresh (random) policy's plans: the longest
     sentences a policy run meets."""
     env = envs.make_env("babyai")
-    wm, _, cfg = S.load_world_model(wm_path, S.parse_config([]), env, adopt=True)
+    wm, _, cfg = S.load_world_model(wm_path, S.parse_config([]), S.ENVS["babyai"], adopt=True)
     wm.eval().requires_grad_(False)
     torch.manual_seed(0)
     actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
     h, z = S.start_state(wm, env.reset()[0], cfg.imag_batch)
-    feats, _ = S.imagine(wm, actor, h, z, cfg.horizon)
+    feats, _ = wm.rssm.imagine(h, z, cfg.horizon, actor.sample)
     lengths = torch.arange(2, cfg.horizon + 2).expand(cfg.imag_batch, cfg.horizon)
-    ids = wm.translator.greedy(feats, lengths, cfg.max_tokens)
+    ids = wm.translator.greedy(feats, lengths)
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        wm.translator.greedy(feats, lengths, cfg.max_tokens)
+        wm.translator.greedy(feats, lengths)
         times.append(time.perf_counter() - t)
     return {"prefixes": int(lengths.numel()), "decode_s_median": round(float(np.median(times)), 3),
             "tokens_decoded": int(ids.shape[-1])}

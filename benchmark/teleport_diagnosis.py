@@ -93,7 +93,7 @@ def readers_on_real_uses(env, wm, views, cfg, uses=60):
         truth = narrators.REGION_OF[tuple(info["narrator_state"][:2])]
         nll = view_nll(wm, feats[:, 1:], views)[0, 0]  # (3,)
         hits["world_model"] += names[int(nll.argmin())] == truth
-        said = narrators.read_teleports(wm.vocab.decode(wm.translator.greedy(feats, torch.tensor([2]), cfg.max_tokens)[0]))
+        said = narrators.read_teleports(wm.vocab.decode(wm.translator.greedy(feats, torch.tensor([2]))[0]))
         hits["translator"] += bool(said) and said[0] == ("blue", truth)
     return {k: round(v / uses, 3) for k, v in hits.items()}
 
@@ -127,7 +127,7 @@ def one_step_landing(env, wm, views, cfg, plans):
     decoder = collections.Counter(list(candidates)[i] for i in nll.argmin(-1).tolist())
     windows = torch.cat([torch.cat([f.h.expand(plans, -1), z0], -1)[:, None], landing], 1)  # (n, 2, F)
     said = collections.Counter(blue_landing(wm.vocab.decode(row))
-                               for row in wm.translator.greedy(windows, torch.full((plans,), 2), cfg.max_tokens))
+                               for row in wm.translator.greedy(windows, torch.full((plans,), 2)))
     return {"random_groups": int((entropy > 0.3).sum()), "groups": wm.rssm.S, "decoder": dict(decoder),
             "tvd_decoder": round(tvd(decoder, names), 3), "translator": dict(said),
             "tvd_translator": round(tvd(said, names), 3)}
@@ -137,7 +137,7 @@ def one_step_landing(env, wm, views, cfg, plans):
 def diagnose(run_dir, plans):
     env = envs.make_env("teleport")
     path = os.path.join(run_dir, "somniloquy.pt")
-    wm, ckpt, cfg = S.load_world_model(path, S.parse_config(["--env", "teleport"]), env, adopt=True,
+    wm, ckpt, cfg = S.load_world_model(path, S.parse_config(["--env", "teleport"]), S.ENVS["teleport"], adopt=True,
                                        keys=S.ONLINE_KEYS)
     wm.eval().requires_grad_(False)
     actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
@@ -147,8 +147,8 @@ def diagnose(run_dir, plans):
     torch.manual_seed(0)
     f = S.PosteriorFilter(wm).reset(env.reset()[0])
     h, z = f.h.expand(plans, -1), wm.rssm.sample(f.post.expand(plans, -1, -1))
-    feats, _ = S.imagine(wm, actor, h, z, cfg.plan_len)  # (n, P+1, F)
-    sentences = [wm.vocab.decode(r) for r in wm.translator.greedy(feats, S.plan_lengths(wm, feats), cfg.max_tokens)]
+    feats, _ = wm.rssm.imagine(h, z, cfg.horizon, actor.sample)  # (n, L+1, F)
+    sentences = [wm.vocab.decode(r) for r in wm.translator.greedy(feats, S.plan_lengths_from_continue(wm, feats))]
     nll = view_nll(wm, feats, views)[:, :8]  # (n, 8, 3): each landing view's NLL at each step
     model = [names[i] for i in (nll.flatten(1).argmin(1) % len(names)).tolist()]
     said = [blue_landing(s) for s in sentences]

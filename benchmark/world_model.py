@@ -66,13 +66,13 @@ def authors_config_update(repeats=10):
                           "--ff", "256", "--max-tokens", "200"])
     obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (10, 10, 3), np.uint8),
                                  "direction": gym.spaces.Discrete(4)})
-    wm = S.WorldModel(obs_space, 3, narrators.BABYAI_VOCAB, cfg)
+    wm = S.WorldModel((S.GridEncoder, S.GridDecoder), obs_space, 3, narrators.BABYAI_VOCAB, cfg)
     opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
     # real BabyAI actions, resets and narrations, each observation replaced by a random 10x10 symbolic grid
     # (the content does not change the cost); the step timed is the one training runs
     rng = np.random.default_rng(0)
     replay = S.Replay()
-    for ep in S.explore(envs.make_env("babyai"), 5000, rng, desc="data"):
+    for ep in S.explore(envs.make_env("babyai"), 5000, rng, rewarded=False, desc="data"):
         ep["image"] = np.stack([rng.integers(0, n, (len(ep["image"]), 10, 10), dtype=np.uint8)
                                 for n in S.GRID_CHANNELS], -1)
         replay.add_episode(ep)
