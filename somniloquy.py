@@ -61,9 +61,7 @@ import narrators
 logging.getLogger("sacrebleu").setLevel(logging.ERROR)  # it warns on every sentence-level score
 
 
-# =========================================================================================================
-# 1. Config
-# =========================================================================================================
+# ==== 1. Config ========================================================================================
 
 def flag(default, help_text, saved=False, **kw):
     """A Config field: its command-line flag's help text, and whether a checkpoint must match it (saved)."""
@@ -176,9 +174,7 @@ def parse_config(argv=None) -> Config:
 
 
 
-# =========================================================================================================
-# 2. Math helpers
-# =========================================================================================================
+# ==== 2. Math helpers ==================================================================================
 
 def symlog(x):
     return torch.sign(x) * torch.log1p(x.abs())
@@ -226,9 +222,7 @@ def sinusoidal_positions(length, dim):
     return table  # (length, dim)
 
 
-# =========================================================================================================
-# 3. World model (paper Section 3: DreamerV3's RSSM)
-# =========================================================================================================
+# ==== 3. World model (paper Section 3: DreamerV3's RSSM) ===============================================
 
 def mlp(inp, hidden, out, layers=1):
     """DreamerV3 MLP: (Linear -> LayerNorm -> SiLU) x layers -> Linear."""
@@ -462,9 +456,7 @@ class PosteriorFilter:
         return self.wm.rssm.feat(self.h, self.z)  # (1, F)
 
 
-# =========================================================================================================
-# 4. Translator (Section 4): linear latent embedding f_phi, transformer encoder T_enc, decoder T_dec
-# =========================================================================================================
+# ==== 4. Translator (Section 4): linear latent embedding f_phi, transformer encoder T_enc, decoder T_dec ====
 # Written out instead of nn.Transformer so that decoding can keep a key/value cache: greedy decoding then
 # costs one token's compute per step instead of recomputing the whole prefix.
 
@@ -635,9 +627,7 @@ class Translator(nn.Module):
         return out.squeeze(1) if lengths.dim() == 1 else out
 
 
-# =========================================================================================================
-# 5. Data: episode records, exploration, replay, translation windows (Algorithm 1 lines 3-7, 10, 14-15)
-# =========================================================================================================
+# ==== 5. Data: episode records, exploration, replay, translation windows (Algorithm 1 lines 3-7, 10, 14-15) ====
 # Step t of an episode stores x_t (the observation entries), ``action`` a_{t-1} (the action that led to x_t,
 # 0 at an episode start), ``is_first`` and the narrator state s_t (line 7); where the environment gives a
 # reward, also ``reward`` r_t (received on arriving in x_t) and ``is_terminal`` (x_t ends the episode; a
@@ -761,9 +751,7 @@ def narrate_windows(narrate, vocab, states, windows, max_tokens):
     return out  # (W, N)
 
 
-# =========================================================================================================
-# 6. The Algorithm 1 update: world model + translator (lines 9-20)
-# =========================================================================================================
+# ==== 6. The Algorithm 1 update: world model + translator (lines 9-20) =================================
 
 def world_model_loss(wm: WorldModel, batch, windows, tokens):
     """L_model = beta_pred L_pred + beta_dyn L_dyn + beta_rep L_rep + beta_trans L_trans (line 20).
@@ -810,9 +798,7 @@ def train_step(wm, opt, replay, narrate, cfg: Config, rng):
     return metrics, feat, batch.get("is_terminal")
 
 
-# =========================================================================================================
-# 7. The DreamerV3 actor-critic, trained in imagination
-# =========================================================================================================
+# ==== 7. The DreamerV3 actor-critic, trained in imagination ============================================
 
 class Actor(nn.Module):
     """pi(a_t | s_hat_t) over discrete actions, with DreamerV3's 1% uniform mix."""
@@ -922,9 +908,7 @@ def actor_critic_from_replay(wm, ac, feat, is_terminal, horizon):
     return ac.update(feats, actions, reward, cont)
 
 
-# =========================================================================================================
-# 8. Algorithm 2: a language goal -> reward, and a policy learnt inside the frozen world model (Section 5)
-# =========================================================================================================
+# ==== 8. Algorithm 2: a language goal -> reward, and a policy learnt inside the frozen world model (Section 5) ====
 
 def start_state(wm, obs, batch):
     """Posterior of the (fixed) start state: h_0 (B, D) and B samples z_0 (B, S*K) (Alg. 2 input s_hat_0)."""
@@ -1022,9 +1006,7 @@ def plan_lengths_from_goal(wm, feats, goal_ids):
     return translation_reward(wm, feats, goal_ids)[1].sum(1).long().clamp(max=feats.shape[1] - 1) + 1
 
 
-# =========================================================================================================
-# 9. Evaluators (Section 6.1): translations vs the narration of what truly happened; real success
-# =========================================================================================================
+# ==== 9. Evaluators (Section 6.1): translations vs the narration of what truly happened; real success ====
 # Every evaluator draws from its own generators, seeded by the caller: evaluating more or less often, or
 # with more plans, leaves the training run untouched.
 
@@ -1156,10 +1138,6 @@ def tvd_of_readings(readings):
                            + unreadable / total)
     return tvd
 
-def teleport_tvd(sentences):
-    """{teleporter: TVD} of a batch of plan translations (see tvd_of_readings)."""
-    return tvd_of_readings([narrators.read_teleports(s) for s in sentences])
-
 def perfect_readings(readings, rng):
     """The same teleporter uses with every landing drawn from the true probabilities: what a perfect world
     model and translator would say. Its TVD is the floor that a finite number of plans leaves."""
@@ -1230,9 +1208,7 @@ def tvd_summary(final):
     return (f"final mean TVD {final['mean_tvd']:.3f} (a perfect model with as many plans: {final['floor_tvd']:.3f}; "
             f"pooled over all plans {final['pooled_tvd']:.3f}), evaluation return {final['return']:.2f}")
 
-# =========================================================================================================
-# 10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main()
-# =========================================================================================================
+# ==== 10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main() ====
 
 @dataclass
 class EnvSpec:
@@ -1292,7 +1268,9 @@ class Run:
             if not spec.online:
                 np.savez_compressed(os.path.join(run_dir, "replay.npz"), **self.replay.flat)  # extrinsic baseline
         else:
-            restore_training(state, self.wm, self.opt, self.rng, self.log)
+            self.wm.load_state_dict(state["wm"]), self.opt.load_state_dict(state["opt"]), self.log.restore(state["rows"])
+            self.rng.bit_generator.state = state["numpy_rng"]
+            torch.set_rng_state(state["torch_rng"].cpu())
             for ep in (state["replay"], state["episode"]):  # the episode in progress was cut where it stopped
                 if ep is not None:
                     self.replay.add_episode(ep)
@@ -1336,8 +1314,9 @@ class Run:
         return row
 
     def checkpoint(self):
-        save_atomic({**training_state(self.cfg, self.keys, self.wm, self.opt, self.rng, self.log),
-                     "replay": self.replay.flat, "episode": self.episode and finish_episode(self.episode), "step": self.step,
+        save_atomic({"settings": {k: getattr(self.cfg, k) for k in self.keys}, "wm": self.wm.state_dict(),
+                     "opt": self.opt.state_dict(), "numpy_rng": self.rng.bit_generator.state, "rows": self.log.rows,
+                     "torch_rng": torch.get_rng_state(), "replay": self.replay.flat, "episode": self.episode and finish_episode(self.episode), "step": self.step,
                      "updates": self.updates, "returns": self.returns, "explore_s": self.explore_s,
                      "train_s": self.train_s, **({"ac": self.ac.training_state()} if self.ac else {})},
                     os.path.join(self.run_dir, RESUME))
@@ -1385,7 +1364,7 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
         plot_curves(run.log.rows, "updates", [(k, [(k, "-", None)], None) for k in run.log.rows[0] if k.startswith("loss/")],
                     os.path.join(run_dir, plot_name))
     train_s = time.time() - start
-    ckpt = {"settings": settings_of(cfg, keys), "state_dict": run.wm.state_dict(), "vocab": run.wm.vocab.words,
+    ckpt = {"settings": {k: getattr(cfg, k) for k in keys}, "state_dict": run.wm.state_dict(), "vocab": run.wm.vocab.words,
             "history": evals, "timing": {"explore_s": round(run.explore_s, 1), "train_s": round(train_s, 1),
                                          "updates_per_s": round(run.total / train_s, 2)},
             **({"actor": run.ac.actor.state_dict(), "critic": run.ac.critic.state_dict()} if run.ac else {})}
@@ -1546,9 +1525,7 @@ def main(argv=None):
 
 
 
-# =========================================================================================================
-# 11. Plumbing: metric rows, plots, checkpoints
-# =========================================================================================================
+# ==== 11. Plumbing: metric rows, plots, checkpoints ====================================================
 
 class MetricLog:
     """Metric rows, each written as one JSON line of ``path`` at once (tensors and floats rounded)."""
@@ -1615,9 +1592,6 @@ def read_checkpoint(path, device):
         raise CheckpointMismatch(f"{path} is not a Somniloquy checkpoint ({type(e).__name__})") from None
     return ckpt
 
-def settings_of(cfg: Config, keys) -> dict:
-    return {k: getattr(cfg, k) for k in keys}
-
 def settings_diff(saved, cfg: Config, keys):
     return [f"--{k.replace('_', '-')} {saved.get(k)!r} (asked {getattr(cfg, k)!r})" for k in keys
             if saved.get(k) != getattr(cfg, k)]
@@ -1654,19 +1628,6 @@ def find_run(cfg: Config, run_dir, final_name, keys):
                                      + ". Pass --retrain to start anew or --run-dir to keep both.")
     final = os.path.join(run_dir, final_name)
     return ("finished", final) if os.path.exists(final) and not cfg.retrain else ("fresh", None)
-
-def training_state(cfg: Config, keys, wm, opt, rng, log):
-    """What a killed run needs to go on: model, optimiser, generators, metric rows (callers add the rest)."""
-    return {"settings": settings_of(cfg, keys), "wm": wm.state_dict(), "opt": opt.state_dict(),
-            "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "rows": log.rows}
-
-def restore_training(state, wm, opt, rng, log):
-    wm.load_state_dict(state["wm"])
-    opt.load_state_dict(state["opt"])
-    rng.bit_generator.state = state["numpy_rng"]
-    torch.set_rng_state(state["torch_rng"].cpu())
-    log.restore(state["rows"])
-    return state
 
 if __name__ == "__main__":
     sys.exit(main())

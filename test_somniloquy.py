@@ -560,17 +560,21 @@ def test_reading_teleports_back_from_sentences():
         assert read(garbled) is None
 
 
+def teleport_tvd(sentences):
+    return S.tvd_of_readings([narrators.read_teleports(s) for s in sentences])
+
+
 def test_teleport_tvd_on_a_hand_example():
     blue = "i start in the blue room then take the blue teleporter to the {} and move towards the goal"
     sentences = [blue.format("green room")] * 3 + [blue.format("middle corridor")] * 1 + ["garbled words"]
     # blue: 3 x green room, 1 x middle corridor, 0 x purple room, 1 unreadable, of 5 outcomes
     expected = 0.5 * (abs(3 / 5 - 1 / 3) + abs(1 / 5 - 1 / 3) + abs(0 - 1 / 3) + 1 / 5)
-    assert S.teleport_tvd(sentences) == {"blue": pytest.approx(expected)}
+    assert teleport_tvd(sentences) == {"blue": pytest.approx(expected)}
     exact = [blue.format(r) for r in ("green room", "middle corridor", "purple room")]
-    assert S.teleport_tvd(exact) == {"blue": pytest.approx(0.0)}
+    assert teleport_tvd(exact) == {"blue": pytest.approx(0.0)}
     wrong = ["i start in the green room then take the green teleporter to the blue room and reach the goal"]
-    assert S.teleport_tvd(wrong) == {"green": pytest.approx(1.0)}  # a destination it never leads to
-    assert S.teleport_tvd(["i start in the blue room and stay as far from the goal"]) == {}
+    assert teleport_tvd(wrong) == {"green": pytest.approx(1.0)}  # a destination it never leads to
+    assert teleport_tvd(["i start in the blue room and stay as far from the goal"]) == {}
 
 
 def test_actor_critic_ignores_everything_after_a_terminal_state():
