@@ -22,7 +22,8 @@ Shape letters in comments (one meaning each):
     W translation windows  M latent steps of a window   N tokens of a sentence   V vocabulary
     d translator width     nh attention heads    R, P decoding grid: P sentences for each of R latent rows
 
-Contents (leaves before what uses them; sections 1-9 are the whole method, 10-11 run it):
+Contents (in the paper's order, leaves first: the translator of 4 is part of 3's WorldModel; 1-9 are the whole
+method, 10-11 run it):
     1. Config             2. Math helpers (symlog, two-hot, lambda-return)
     3. World model (Section 3): grid encoder/decoder, LayerNorm GRU, RSSM, heads, KL balancing, WorldModel,
        the posterior filter of Algorithm 1 lines 4-5
@@ -31,7 +32,7 @@ Contents (leaves before what uses them; sections 1-9 are the whole method, 10-11
     6. The Algorithm 1 update       7. DreamerV3 actor-critic, also from replayed posterior states
     8. Algorithm 2 (Section 5): entailment, first-hit / naive / extrinsic rewards, a plan's predicted end
     9. Evaluators (Section 6.1): held-out windows, real success, plans vs execution, TVD
-   10. Experiments: one table row per environment, the BabyAI phases, the online loop, main()
+   10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main()
    11. Plumbing: metric rows, plots, checkpoints
 """
 
@@ -488,7 +489,7 @@ class TransformerLayer(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x, causal=False, memory_kv=None, memory_mask=None):
-        """x (W, L, d); memory_kv: cross-attention keys/values (W, nh, M, d/nh) of the encoded latents."""
+        """x (W, n, d) for n tokens or latents; memory_kv: cross-attention keys/values (W, nh, M, d/nh) of the encoded latents."""
         y = self.norm1(x)
         x = x + self.drop(self.self_attn(y, *self.self_attn.keys_values(y), causal=causal))
         if self.cross_attn is not None:
@@ -963,7 +964,7 @@ def extrinsic_reward(head, wm, feats, goal_ids):
 
 @torch.no_grad()
 def posterior_features(wm, flat, chunk=650):
-    """Posterior feats (N, F) of every stored step of a flat replay, filtered in chunks (is_first resets)."""
+    """Posterior feats (n, F) of all n stored steps of a flat replay, filtered in chunks (is_first resets)."""
     n = len(flat["is_first"])
     out = []
     for i in range(0, n, chunk * 32):
@@ -976,14 +977,14 @@ def posterior_features(wm, flat, chunk=650):
         batch["is_first"][:, 0] = True
         feat, _, _ = wm.observe(to_torch(batch, wm.encoder.keys, wm.cfg.device))
         out.append(feat.flatten(0, 1)[:m])
-    return torch.cat(out)  # (N, F)
+    return torch.cat(out)  # (n, F)
 
 def train_extrinsic_reward(wm, flat, goal_obj, cfg, rng, updates=2000, batch=1024):
     """Label the exploration data with the true goal test and train a reward head on the frozen latents.
     The reward of arriving in s_t is whether s_t satisfies the goal."""
-    feats = posterior_features(wm, flat)  # (N, F)
+    feats = posterior_features(wm, flat)  # (n, F)
     labels = torch.as_tensor(envs.babyai_goal_reached(flat["narrator_state"], *goal_obj), dtype=torch.float32,
-                             device=cfg.device)  # (N,)
+                             device=cfg.device)  # (n,)
     head = TwoHotHead(feats.shape[1], cfg.hidden).to(cfg.device)
     opt = torch.optim.Adam(head.parameters(), lr=1e-3)
     for _ in range(updates):
@@ -1026,11 +1027,11 @@ def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
     """Translate held-out windows from posterior latents and from prior latents imagined open-loop from the
     window's first posterior state with the window's real actions; compare with the narration.
 
-    episodes: a dict of arrays (E, T, ...) of whole episodes from reset. Returns a report dict.
+    episodes: a dict of arrays (B, T, ...) of B whole episodes from reset. Returns a report dict.
     """
     wm.eval()
     batch = to_torch(episodes, wm.encoder.keys, cfg.device)
-    feat, _, _ = wm.observe(batch)  # (E, T, F)
+    feat, _, _ = wm.observe(batch)  # (B, T, F)
     lengths_per_ep = np.full(len(episodes["is_first"]), episodes["is_first"].shape[1])
     windows = sample_windows(lengths_per_ep, cfg.eval_windows, cfg.window, rng)  # (W, 3)
     post_feats, lengths = gather_windows(feat, windows, cfg.window)  # (W, M, F)
@@ -1258,7 +1259,7 @@ class Run:
         self.opt = torch.optim.Adam(self.wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
         self.rng, self.replay = np.random.default_rng(cfg.seed), Replay()
         self.log = MetricLog(os.path.join(run_dir, run_files(spec)[1]))
-        self.total = (cfg.env_steps - cfg.prefill) // cfg.train_every if spec.online else cfg.updates
+        self.total = cfg.env_steps // cfg.train_every - cfg.prefill // cfg.train_every if spec.online else cfg.updates
         if state is None:  # line 3 with a uniform-random policy: the online prefill, or BabyAI's whole data
             t0, steps = time.time(), cfg.prefill if spec.online else cfg.explore_steps
             self.env.reset(seed=cfg.seed)  # seeds the env's own generator (teleports); later resets go on
@@ -1271,6 +1272,8 @@ class Run:
             self.wm.load_state_dict(state["wm"]), self.opt.load_state_dict(state["opt"]), self.log.restore(state["rows"])
             self.rng.bit_generator.state = state["numpy_rng"]
             torch.set_rng_state(state["torch_rng"].cpu())
+            if state["cuda_rng"]:
+                torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda_rng"]])
             for ep in (state["replay"], state["episode"]):  # the episode in progress was cut where it stopped
                 if ep is not None:
                     self.replay.add_episode(ep)
@@ -1287,6 +1290,7 @@ class Run:
         self.filter.reset(obs)
         self.episode, self.episode_return = start_episode(obs, info, rewarded=self.spec.online), 0.0
 
+    @torch.no_grad()
     def act(self):
         """Lines 3-7: act from the posterior of the real state, step the env, store the transition."""
         action = int(self.ac.actor.sample(self.filter.feat))
@@ -1316,7 +1320,8 @@ class Run:
     def checkpoint(self):
         save_atomic({"settings": {k: getattr(self.cfg, k) for k in self.keys}, "wm": self.wm.state_dict(),
                      "opt": self.opt.state_dict(), "numpy_rng": self.rng.bit_generator.state, "rows": self.log.rows,
-                     "torch_rng": torch.get_rng_state(), "replay": self.replay.flat, "episode": self.episode and finish_episode(self.episode), "step": self.step,
+                     "torch_rng": torch.get_rng_state(), "replay": self.replay.flat,
+                     "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [], "episode": self.episode and finish_episode(self.episode), "step": self.step,
                      "updates": self.updates, "returns": self.returns, "explore_s": self.explore_s,
                      "train_s": self.train_s, **({"ac": self.ac.training_state()} if self.ac else {})},
                     os.path.join(self.run_dir, RESUME))
@@ -1379,7 +1384,7 @@ def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
         env, heldout_rng = spec.make(cfg), np.random.default_rng(cfg.seed + 10_000)  # other actions than training's
         episodes = [ep for ep in explore(env, 64 * 64, heldout_rng, rewarded=False, desc="held-out")
                     if len(ep["is_first"]) == env.max_steps + 1]
-        heldout = {k: np.stack([ep[k] for ep in episodes]) for k in episodes[0]}  # (E, T, ...)
+        heldout = {k: np.stack([ep[k] for ep in episodes]) for k in episodes[0]}  # (B, T, ...)
         ckpt["report"] = {**evaluate_translation(wm, heldout, spec.narrate, cfg, heldout_rng), **ckpt["timing"]}
         save_atomic(ckpt, path)
         with open(os.path.join(os.path.dirname(path), "wm_report.json"), "w") as f:
@@ -1413,6 +1418,7 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
     out_dir = os.path.join(os.path.dirname(wm_path), f"policy-{cfg.goal.replace(' ', '_')}-{cfg.reward}")
     os.makedirs(out_dir, exist_ok=True)
     goal_ids = torch.tensor(wm.vocab.encode(cfg.goal)[1:-1], device=cfg.device)
+    torch.manual_seed(cfg.seed)  # the same policy whether the world model was trained in this process or reused
     reward_fn = goal_reward(cfg, wm, goal_obj, wm_path, np.random.default_rng(cfg.seed))
     ac = ActorCritic(wm.feat_size, wm.actions, cfg).to(cfg.device)
     env, eval_env = spec.make(cfg), spec.make(cfg)  # evaluation plays its own env
@@ -1574,8 +1580,12 @@ class CheckpointMismatch(Exception):
 
 def save_atomic(obj, path):
     """A checkpoint is written whole or not at all: a run killed while saving keeps the previous one."""
-    torch.save(obj, path + ".tmp")
-    os.replace(path + ".tmp", path)
+    try:
+        torch.save(obj, path + ".tmp")
+        os.replace(path + ".tmp", path)
+    finally:
+        if os.path.exists(path + ".tmp"):
+            os.remove(path + ".tmp")
 
 def save_final(ckpt, path):
     """The finished model; the resume state beside it has served its purpose."""
@@ -1605,7 +1615,8 @@ def load_world_model(path, cfg: Config, spec: EnvSpec, adopt=False, keys=WORLD_M
     if diff:
         raise CheckpointMismatch(f"{path} was trained with other settings: " + ", ".join(diff)
                                  + ("" if adopt else ". Pass --retrain to replace it or --run-dir to keep both."))
-    cfg = dataclasses.replace(cfg, **ckpt["settings"])
+    known = {f.name for f in dataclasses.fields(Config)}  # an older checkpoint may hold settings since renamed
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in ckpt["settings"].items() if k in known})
     wm = make_world_model(spec, spec.make(cfg), cfg)
     wm.load_state_dict(ckpt["state_dict"])
     return wm, ckpt, cfg
@@ -1618,14 +1629,18 @@ def find_run(cfg: Config, run_dir, final_name, keys):
         return "finished", cfg.world_model
     resume = os.path.join(run_dir, RESUME)
     if os.path.exists(resume):
-        state = read_checkpoint(resume, cfg.device)
-        diff = settings_diff(state["settings"], cfg, keys)
+        try:
+            state = read_checkpoint(resume, cfg.device)
+            diff = settings_diff(state["settings"], cfg, keys)
+        except CheckpointMismatch as e:
+            state, diff = None, [str(e)]
         if not diff:
             print(f"going on from the checkpoint of an interrupted run, {resume}")
             return "resume", state
         if not cfg.retrain:
             raise CheckpointMismatch(f"{resume} (an interrupted run) has other settings: " + ", ".join(diff)
                                      + ". Pass --retrain to start anew or --run-dir to keep both.")
+        os.remove(resume)  # --retrain gives up the interrupted run
     final = os.path.join(run_dir, final_name)
     return ("finished", final) if os.path.exists(final) and not cfg.retrain else ("fresh", None)
 

@@ -407,8 +407,8 @@ def stub_model(reach):
 
 def test_translation_reward_on_a_stub_translator():
     wm = stub_model(reach=[3, 99, 1])  # row 0: prefix s_0..s_2 (3 latents) first says the goal
-    reward, cont = S.translation_reward(wm, torch.zeros(3, 5, 4), GOAL_IDS)  # B=3, H=4
-    assert wm.translator.calls == [(3, 4)]  # every prefix s_{0:t+1}, t = 1..H, in one call
+    reward, cont = S.translation_reward(wm, torch.zeros(3, 5, 4), GOAL_IDS)  # B=3, L=4
+    assert wm.translator.calls == [(3, 4)]  # every prefix s_{0:t+1}, t = 1..L, in one call
     assert reward.tolist() == [[0, 0, 1, 0, 0], [0, 0, 0, 0, 0], [0, 1, 0, 0, 0]]
     assert cont.tolist() == [[1, 1, 0, 0, 0], [1, 1, 1, 1, 1], [1, 0, 0, 0, 0]]
 
@@ -623,13 +623,20 @@ def test_predicted_plan_ends_from_the_continue_head_and_from_the_goal():
 
 TINY_TELEPORT = ["--env", "teleport", "--env-steps", "600", "--prefill", "200", "--train-every", "8",
                  "--tvd-every", "300", "--tvd-episodes", "2", "--tvd-plans", "4", "--log-every", "10",
-                 "--max-tokens", "40"]
+                 "--max-tokens", "40", "--checkpoint-every", "2"]
 
 
-def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoints(tmp_path):
-    run_dir = str(tmp_path / "tp")
-    first = run_cli(*TINY, *TINY_TELEPORT, "--run-dir", run_dir, cwd=tmp_path)
-    assert first.returncode == 0, first.stderr
+@pytest.fixture(scope="module")
+def teleport_run(tmp_path_factory):
+    """One tiny online teleporter run, which several tests read (each run costs seconds)."""
+    root = tmp_path_factory.mktemp("teleport")
+    result = run_cli(*TINY, *TINY_TELEPORT, "--run-dir", str(root / "tp"), cwd=root)
+    assert result.returncode == 0, result.stderr
+    return str(root / "tp"), result
+
+
+def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoints(tmp_path, teleport_run):
+    run_dir, first = teleport_run
     last = first.stdout.strip().splitlines()[-1]
     assert last.startswith("final mean TVD") and "evaluation return" in last
     for name in ("somniloquy.pt", "metrics.jsonl", "tvd.png", "report.json"):
@@ -757,25 +764,27 @@ def metric_rows(path, drop=("time_s",)):
     return [{k: v for k, v in json.loads(line).items() if k not in drop} for line in open(path)]
 
 
-def test_two_tiny_runs_with_one_seed_write_identical_metrics(tmp_path):
-    for name, args, files in (("bb", [*TINY, *TINY_POLICY, "--goal", "go to the blue ball"],
-                               ["wm_metrics.jsonl", "policy-go_to_the_blue_ball-translation/policy_metrics.jsonl"]),
-                              ("tp", [*TINY, *TINY_TELEPORT], ["metrics.jsonl"])):
-        for run in ("a", "b"):
-            result = run_cli(*args, "--run-dir", str(tmp_path / f"{name}-{run}"), cwd=tmp_path)
-            assert result.returncode == 0, result.stderr
-        for f in files:
-            a, b = (metric_rows(tmp_path / f"{name}-{run}" / f) for run in ("a", "b"))
-            assert a == b and len(a) >= 2, (name, f)
-
-
-def test_evaluation_settings_leave_the_training_run_untouched(tmp_path):
-    train_rows = []
-    for run, extra in (("a", []), ("b", ["--tvd-plans", "7", "--tvd-every", "200"])):
-        result = run_cli(*TINY, *TINY_TELEPORT, *extra, "--run-dir", str(tmp_path / run), cwd=tmp_path)
+def test_two_tiny_runs_with_one_seed_write_identical_metrics(tmp_path, teleport_run):
+    babyai = [*TINY, *TINY_POLICY, "--goal", "go to the blue ball"]
+    for run in ("a", "b"):
+        result = run_cli(*babyai, "--run-dir", str(tmp_path / run), cwd=tmp_path)
         assert result.returncode == 0, result.stderr
-        train_rows.append([r for r in metric_rows(tmp_path / run / "metrics.jsonl") if "loss/trans" in r])
-    assert train_rows[0] == train_rows[1] and len(train_rows[0]) == 5
+    for f in ("wm_metrics.jsonl", "policy-go_to_the_blue_ball-translation/policy_metrics.jsonl"):
+        a, b = metric_rows(tmp_path / "a" / f), metric_rows(tmp_path / "b" / f)
+        assert a == b and len(a) >= 2, f
+    again = run_cli(*TINY, *TINY_TELEPORT, "--run-dir", str(tmp_path / "tp"), cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    a, b = (metric_rows(os.path.join(d, "metrics.jsonl")) for d in (teleport_run[0], tmp_path / "tp"))
+    assert a == b and len(a) == 7  # 5 training lines, 2 evaluations: the teleports are seeded too
+
+
+def test_evaluation_settings_leave_the_training_run_untouched(tmp_path, teleport_run):
+    result = run_cli(*TINY, *TINY_TELEPORT, "--tvd-plans", "7", "--tvd-every", "200", "--tvd-episodes", "1",
+                     "--run-dir", str(tmp_path / "tp"), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    a, b = ([r for r in metric_rows(os.path.join(d, "metrics.jsonl")) if "loss/trans" in r]
+            for d in (teleport_run[0], tmp_path / "tp"))
+    assert a == b and len(a) == 5
 
 
 def test_evaluation_plays_its_own_env_and_leaves_the_training_episode_alone(tmp_path):
@@ -819,18 +828,70 @@ def run_until_checkpoint_then_kill(args, run_dir, cwd):
     return stderr
 
 
-def test_killed_runs_go_on_from_their_last_checkpoint(tmp_path):
-    babyai = [*TINY, "--updates", "40", "--checkpoint-every", "5", "--log-every", "5"]
-    teleport = [*TINY, *TINY_TELEPORT, "--env-steps", "1000", "--checkpoint-every", "5"]
-    for name, args, metrics in (("bb", babyai, "wm_metrics.jsonl"), ("tp", teleport, "metrics.jsonl")):
-        whole, killed = str(tmp_path / f"{name}-whole"), str(tmp_path / f"{name}-killed")
-        assert run_cli(*args, "--run-dir", whole, cwd=tmp_path).returncode == 0
+def test_killed_runs_go_on_from_their_last_checkpoint(tmp_path, teleport_run):
+    babyai = [*TINY, "--updates", "200", "--checkpoint-every", "5", "--log-every", "5"]
+    assert run_cli(*babyai, "--run-dir", str(tmp_path / "bb-whole"), cwd=tmp_path).returncode == 0
+    for name, args, whole, metrics in (("bb", babyai, str(tmp_path / "bb-whole"), "wm_metrics.jsonl"),
+                                       ("tp", [*TINY, *TINY_TELEPORT], teleport_run[0], "metrics.jsonl")):
+        killed = str(tmp_path / f"{name}-killed")
         run_until_checkpoint_then_kill(args, killed, tmp_path)
         again = run_cli(*args, "--run-dir", killed, cwd=tmp_path)
         assert again.returncode == 0 and "going on from" in again.stdout, again.stderr
         assert not os.path.exists(os.path.join(killed, "resume.pt"))  # a finished run leaves no resume state
         a, b = metric_rows(os.path.join(whole, metrics)), metric_rows(os.path.join(killed, metrics))
-        counters = [{k: r[k] for k in ("env_steps", "updates") if k in r} for r in a]
-        assert counters == [{k: r[k] for k in ("env_steps", "updates") if k in r} for r in b]
+        counters = [{k: r[k] for k in ("env_steps", "updates")} for r in a]
+        assert counters == [{k: r[k] for k in ("env_steps", "updates")} for r in b]
         if name == "bb":  # a fixed replay and every generator restored: the very same run
             assert a == b
+
+
+def test_one_horizon_flag_with_a_default_per_environment():
+    assert S.parse_config([]).horizon == 31 and S.parse_config(["--env", "teleport"]).horizon == 15
+    assert S.parse_config(["--env", "teleport", "--horizon", "7"]).horizon == 7
+
+
+def test_imagination_with_given_actions_follows_them_in_order():
+    torch.manual_seed(0)
+    rssm = S.RSSM(6, 3, deter=8, stoch=4, classes=5, hidden=8)
+    h, z = torch.randn(2, 8), S.RSSM.sample(torch.randn(2, 4, 5))
+    actions = torch.tensor([[0, 2, 1, 1], [2, 2, 0, 1]])
+    given, taken = rssm.imagine(h, z, 4, actions, torch.Generator().manual_seed(1))
+    steps = iter(actions.T)
+    policy, _ = rssm.imagine(h, z, 4, lambda feat: next(steps), torch.Generator().manual_seed(1))
+    assert torch.equal(taken, actions) and torch.equal(given, policy) and given.shape == (2, 5, 8 + 20)
+    assert torch.equal(given[:, 0], S.RSSM.feat(h, z))  # s_hat_0 is the start state itself
+
+
+def test_a_checkpoint_restores_every_piece_of_an_online_run(tmp_path):
+    torch.manual_seed(0)
+    cfg = tiny_config(*TINY_TELEPORT)
+    spec = S.ENVS["teleport"]
+    run = S.Run(cfg, spec, str(tmp_path))
+    for _ in range(3):
+        for _ in range(cfg.train_every):
+            run.act()
+        run.updates += 1
+        run.update()
+    run.checkpoint()
+    state = S.read_checkpoint(str(tmp_path / "resume.pt"), "cpu")
+    (tmp_path / "again").mkdir()
+    again = S.Run(cfg, spec, str(tmp_path / "again"), state)
+    for a, b in ((run.wm, again.wm), (run.ac, again.ac)):  # the slow critic is part of the actor-critic
+        assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    for a, b in ((run.opt, again.opt), (run.ac.actor_opt, again.ac.actor_opt), (run.ac.critic_opt, again.ac.critic_opt)):
+        assert str(a.state_dict()) == str(b.state_dict())
+    assert (run.ac.scale.low, run.ac.scale.high) == (again.ac.scale.low, again.ac.scale.high) != (0.0, 0.0)
+    assert (run.step, run.updates, run.returns) == (again.step, again.updates, again.returns)
+    assert len(again.replay) == len(run.replay) + len(run.episode["is_first"])  # the episode in progress, cut
+    assert run.rng.bit_generator.state == again.rng.bit_generator.state
+
+
+def test_retrain_gives_up_an_interrupted_run_with_other_settings(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    torch.save({"settings": {"env": "babyai", "deter": 999}}, run_dir / "resume.pt")
+    refused = run_cli(*TINY, "--run-dir", str(run_dir), cwd=tmp_path)
+    assert refused.returncode == 2 and "--deter 999" in refused.stderr and "Traceback" not in refused.stderr
+    fresh = run_cli(*TINY, "--retrain", "--run-dir", str(run_dir), cwd=tmp_path)
+    assert fresh.returncode == 0 and "going on" not in fresh.stdout, fresh.stderr
+    assert not (run_dir / "resume.pt").exists() and (run_dir / "world_model.pt").exists()
