@@ -489,7 +489,7 @@ class TransformerLayer(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x, causal=False, memory_kv=None, memory_mask=None):
-        """x (W, n, d) for n tokens or latents; memory_kv: cross-attention keys/values (W, nh, M, d/nh) of the encoded latents."""
+        """x (W, n, d), n tokens or latents; memory_kv: cross-attention keys/values (W, nh, M, d/nh) of the latents."""
         y = self.norm1(x)
         x = x + self.drop(self.self_attn(y, *self.self_attn.keys_values(y), causal=causal))
         if self.cross_attn is not None:
@@ -1263,13 +1263,14 @@ class Run:
         if state is None:  # line 3 with a uniform-random policy: the online prefill, or BabyAI's whole data
             t0, steps = time.time(), cfg.prefill if spec.online else cfg.explore_steps
             self.env.reset(seed=cfg.seed)  # seeds the env's own generator (teleports); later resets go on
-            for ep in explore(self.env, steps, self.rng, rewarded=spec.online, desc="prefill" if spec.online else "explore"):
+            for ep in explore(self.env, steps, self.rng, spec.online, "prefill" if spec.online else "explore"):
                 self.replay.add_episode(ep)
             self.step, self.updates, self.returns, self.explore_s, self.train_s = steps, 0, [], time.time() - t0, 0.0
             if not spec.online:
                 np.savez_compressed(os.path.join(run_dir, "replay.npz"), **self.replay.flat)  # extrinsic baseline
         else:
-            self.wm.load_state_dict(state["wm"]), self.opt.load_state_dict(state["opt"]), self.log.restore(state["rows"])
+            self.wm.load_state_dict(state["wm"]), self.opt.load_state_dict(state["opt"])
+            self.log.restore(state["rows"])
             self.rng.bit_generator.state = state["numpy_rng"]
             torch.set_rng_state(state["torch_rng"].cpu())
             if state["cuda_rng"]:
@@ -1321,7 +1322,8 @@ class Run:
         save_atomic({"settings": {k: getattr(self.cfg, k) for k in self.keys}, "wm": self.wm.state_dict(),
                      "opt": self.opt.state_dict(), "numpy_rng": self.rng.bit_generator.state, "rows": self.log.rows,
                      "torch_rng": torch.get_rng_state(), "replay": self.replay.flat,
-                     "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [], "episode": self.episode and finish_episode(self.episode), "step": self.step,
+                     "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+                     "episode": self.episode and finish_episode(self.episode), "step": self.step,
                      "updates": self.updates, "returns": self.returns, "explore_s": self.explore_s,
                      "train_s": self.train_s, **({"ac": self.ac.training_state()} if self.ac else {})},
                     os.path.join(self.run_dir, RESUME))
@@ -1364,12 +1366,14 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
                                                   ("pooled_tvd", "s-", "pooled over all plans"),
                                                   ("floor_tvd", "k--", "perfect model, same plans")], (0, 1)),
                                          ("evaluation return", [("return", "o-", None)], (-0.05, 1.05))],
-                    os.path.join(run_dir, plot_name), f"translation gradients {'detached' if cfg.detach_translator else 'on'}")
+                    os.path.join(run_dir, plot_name),
+                    f"translation gradients {'detached' if cfg.detach_translator else 'on'}")
     else:
-        plot_curves(run.log.rows, "updates", [(k, [(k, "-", None)], None) for k in run.log.rows[0] if k.startswith("loss/")],
-                    os.path.join(run_dir, plot_name))
+        losses = [(k, [(k, "-", None)], None) for k in run.log.rows[0] if k.startswith("loss/")]
+        plot_curves(run.log.rows, "updates", losses, os.path.join(run_dir, plot_name))
     train_s = time.time() - start
-    ckpt = {"settings": {k: getattr(cfg, k) for k in keys}, "state_dict": run.wm.state_dict(), "vocab": run.wm.vocab.words,
+    ckpt = {"settings": {k: getattr(cfg, k) for k in keys}, "state_dict": run.wm.state_dict(),
+            "vocab": run.wm.vocab.words,
             "history": evals, "timing": {"explore_s": round(run.explore_s, 1), "train_s": round(train_s, 1),
                                          "updates_per_s": round(run.total / train_s, 2)},
             **({"actor": run.ac.actor.state_dict(), "critic": run.ac.critic.state_dict()} if run.ac else {})}
@@ -1439,8 +1443,9 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
     plot_curves(log.rows, "update", [("success rate", [("modelled_success", "-", "modelled"), ("real_success", "o-",
                 "real")], (-0.05, 1.05))], os.path.join(out_dir, "success.png"), f"{cfg.goal} ({cfg.reward})",
                 scale={"real_success": cfg.eval_episodes})
-    plans = evaluate_plans(eval_env, wm, ac.actor, spec.narrate, cfg.horizon, functools.partial(
-        plan_lengths_from_goal, goal_ids=goal_ids), seed=(cfg.seed, 2), real_end=functools.partial(goal_reached, goal_obj=goal_obj))
+    plans = evaluate_plans(eval_env, wm, ac.actor, spec.narrate, cfg.horizon,
+                           functools.partial(plan_lengths_from_goal, goal_ids=goal_ids), seed=(cfg.seed, 2),
+                           real_end=functools.partial(goal_reached, goal_obj=goal_obj))
     real = log.rows[-1]["real_success"]
     report = {"goal": cfg.goal, "reward": cfg.reward, "real_success": real, "episodes": cfg.eval_episodes,
               "first_full_success_update": next((r["update"] for r in log.rows
@@ -1562,9 +1567,10 @@ def plot_curves(rows, x, panels, path, title="", scale=None):
     fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.2), squeeze=False)
     for ax, (label, lines, ylim) in zip(axes[0], panels):
         for key, style, legend in lines:
-            points = [(r[x], np.nan if r[key] is None else r[key] / (scale or {}).get(key, 1)) for r in rows if key in r]
-            if points:
-                ax.plot(*zip(*points), style, label=legend)
+            divide = (scale or {}).get(key, 1)
+            scaled = [(r[x], np.nan if r[key] is None else r[key] / divide) for r in rows if key in r]
+            if scaled:
+                ax.plot(*zip(*scaled), style, label=legend)
         ax.set_xlabel(x.replace("_", " ")), ax.set_ylabel(label)
         if ylim:
             ax.set_ylim(*ylim)
