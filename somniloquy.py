@@ -116,7 +116,7 @@ class Config:
     # behaviour: Algorithm 2 on babyai, online DreamerV3 elsewhere
     horizon: int = flag(None, "imagined steps of a rollout: the actor-critic's horizon, the plan evaluator's plan "
                         "length, the step limit of real babyai episodes (babyai 31, the paper's; teleport 15)", True)
-    goal: str = flag(None, "babyai: language goal, e.g. 'go to the blue ball' (none: world model only)")
+    goal: str = flag(None, "babyai: language goal, e.g. 'go to the blue ball'; without one, only the world model")
     reward: str = flag("translation", "babyai: how imagined states are rewarded: translation (the first prefix "
                        "entailing the goal, the paper's), naive (the whole plan), extrinsic (a reward head on the "
                        "true goal test)", choices=["translation", "naive", "extrinsic"])
@@ -150,7 +150,8 @@ ONLINE_KEYS = tuple(k for k in SAVED if k not in OFFLINE_ONLY)
 def parse_config(argv=None) -> Config:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     for f in dataclasses.fields(Config):
-        name, shown = "--" + f.name.replace("_", "-"), "per environment" if f.default is None else f.default
+        per_env = f.name in ENV_DEFAULTS["babyai"]
+        name, shown = "--" + f.name.replace("_", "-"), "per environment" if per_env else f.default
         kw = {"action": "store_true"} if f.type is bool else {"type": f.type, "choices": f.metadata.get("choices")}
         parser.add_argument(name, default=None, help=f"{f.metadata['help']} (default: {shown})", **kw)
     given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}  # None: not given
