@@ -606,6 +606,8 @@ def test_plan_evaluation_stops_where_the_model_or_the_episode_ends():
         assert 0 <= p["bleu4"] <= 1 and len(p["narration"].split()) >= 4
     predicted = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, lambda wm, feats: torch.tensor([7]), seed=0)
     assert [p["steps"] for p in predicted] == [6]  # the model predicts the end after 6 steps (7 latent states)
+    last = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, lambda wm, feats: torch.tensor([15]), seed=0)
+    assert [p["steps"] for p in last] == [14]  # an end predicted at the plan's last step but one still ends it
     steps = iter(range(1, 100))
     real = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, whole_plan, seed=0,
                             real_end=lambda info: next(steps) == 20)
@@ -892,6 +894,10 @@ def test_retrain_gives_up_an_interrupted_run_with_other_settings(tmp_path):
     torch.save({"settings": {"env": "babyai", "deter": 999}}, run_dir / "resume.pt")
     refused = run_cli(*TINY, "--run-dir", str(run_dir), cwd=tmp_path)
     assert refused.returncode == 2 and "--deter 999" in refused.stderr and "Traceback" not in refused.stderr
+    (run_dir / "world_model.pt").write_bytes(b"a finished model")
+    cfg = tiny_config("--retrain", "--run-dir", str(run_dir))
+    assert S.find_run(cfg, str(run_dir), "world_model.pt", S.WORLD_MODEL_KEYS) == ("fresh", None)
+    assert not (run_dir / "resume.pt").exists()  # given up at once, not at the first checkpoint
     fresh = run_cli(*TINY, "--retrain", "--run-dir", str(run_dir), cwd=tmp_path)
     assert fresh.returncode == 0 and "going on" not in fresh.stdout, fresh.stderr
     assert not (run_dir / "resume.pt").exists() and (run_dir / "world_model.pt").exists()
