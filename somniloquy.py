@@ -1239,9 +1239,10 @@ RESUME = "resume.pt"  # the training state a killed run goes on from, removed wh
 
 
 def run_files(spec: EnvSpec):
-    """(final checkpoint, metric lines, loss plot) of a run directory, and the settings it must match."""
-    return (("somniloquy.pt", "metrics.jsonl", "tvd.png", ONLINE_KEYS) if spec.online
-            else ("world_model.pt", "wm_metrics.jsonl", "wm_losses.png", WORLD_MODEL_KEYS))
+    """The files of a run directory (final checkpoint, metric lines, figure) and the settings it must match."""
+    return (dict(checkpoint="somniloquy.pt", metrics="metrics.jsonl", figure="tvd.png", keys=ONLINE_KEYS) if spec.online
+            else dict(checkpoint="world_model.pt", metrics="wm_metrics.jsonl", figure="wm_losses.png",
+                      keys=WORLD_MODEL_KEYS))
 
 
 def make_world_model(spec: EnvSpec, env, cfg: Config):
@@ -1253,13 +1254,13 @@ class Run:
     replay, counters, generators; fresh, or restored from the checkpoint of an interrupted run."""
 
     def __init__(self, cfg: Config, spec: EnvSpec, run_dir, state=None):
-        self.cfg, self.spec, self.run_dir, self.keys = cfg, spec, run_dir, run_files(spec)[3]
+        self.cfg, self.spec, self.run_dir, self.keys = cfg, spec, run_dir, run_files(spec)["keys"]
         self.env, self.eval_env = spec.make(cfg), spec.make(cfg)  # evaluation plays its own env
         self.wm = make_world_model(spec, self.env, cfg)
         self.ac = ActorCritic(self.wm.feat_size, self.wm.actions, cfg).to(cfg.device) if spec.online else None
         self.opt = torch.optim.Adam(self.wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
         self.rng, self.replay = np.random.default_rng(cfg.seed), Replay()
-        self.log = MetricLog(os.path.join(run_dir, run_files(spec)[1]))
+        self.log = MetricLog(os.path.join(run_dir, run_files(spec)["metrics"]))
         self.total = cfg.env_steps // cfg.train_every - cfg.prefill // cfg.train_every if spec.online else cfg.updates
         if state is None:  # line 3 with a uniform-random policy: the online prefill, or BabyAI's whole data
             t0, steps = time.time(), cfg.prefill if spec.online else cfg.explore_steps
@@ -1360,7 +1361,8 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
             run.train_s = time.time() - start
             run.checkpoint()
     bar.close()
-    final, _, plot_name, keys = run_files(spec)
+    files = run_files(spec)
+    final, plot_name, keys = files["checkpoint"], files["figure"], files["keys"]
     evals = [r for r in run.log.rows if "return" in r]
     if spec.online:  # the paper's Figure 3, for this run
         plot_curves(evals, "env_steps", [("TVD", [("mean_tvd", "o-", "mean TVD (per start state)"),
@@ -1395,10 +1397,11 @@ def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
         with open(os.path.join(os.path.dirname(path), "wm_report.json"), "w") as f:
             json.dump(ckpt["report"], f, indent=2)
     report = ckpt["report"]
-    for name, what in (("posterior", "posterior latents"), ("prior", "imagined latents (open loop)")):
+    kinds = (("posterior", "posterior latents"), ("prior", "imagined latents (open loop)"))
+    for name, _ in kinds:
         for ex in report[name]["examples"][:2]:
             print(f"  [{name}] narration:   {ex['narration']}\n  [{name}] translation: {ex['translation']}")
-    for name, what in (("posterior", "posterior latents"), ("prior", "imagined latents (open loop)")):
+    for name, what in kinds:
         print(f"translation exact match {100 * report[name]['exact_match']:.1f}%, BLEU-4 {report[name]['bleu4']:.2f} "
               f"on {report['windows']} held-out windows, {what}")
 
@@ -1510,9 +1513,10 @@ def main(argv=None):
     torch.manual_seed(cfg.seed)
     signal.signal(signal.SIGTERM, interrupted)
     try:
-        found, path = find_run(cfg, run_dir, *run_files(spec)[::3])
+        files = run_files(spec)
+        found, path = find_run(cfg, run_dir, files["checkpoint"], files["keys"])
         if found == "finished":
-            wm, ckpt, cfg = load_world_model(path, cfg, spec, adopt=bool(cfg.world_model), keys=run_files(spec)[3])
+            wm, ckpt, cfg = load_world_model(path, cfg, spec, adopt=bool(cfg.world_model), keys=files["keys"])
             print(f"reusing {'the trained run' if spec.online else 'the world model'} in {path}"
                   + ("" if cfg.world_model else " (pass --retrain to train anew)"))
         else:

@@ -802,16 +802,12 @@ def test_evaluation_plays_its_own_env_and_leaves_the_training_episode_alone(tmp_
     assert (tuple(u.agent_pos), u.agent_dir, u.step_count, len(run.episode["is_first"]), len(run.replay)) == before
     for _ in range(300):  # every stored transition is one the environment can make: a turn, a move, a teleport
         run.act()
-    for ep in [run.replay.flat, finish_episode_states(run.episode)]:
+    for ep in [run.replay.flat, S.finish_episode(run.episode)]:
         states, first = ep["narrator_state"], ep["is_first"]
         for prev, cur, new in zip(states[:-1], states[1:], first[1:]):
             if not new and cur[3] < 0:
                 moved = abs(cur[0] - prev[0]) + abs(cur[1] - prev[1])
                 assert moved <= 1 and (moved == 0 or cur[2] == prev[2]), (prev, cur)
-
-
-def finish_episode_states(ep):
-    return {k: np.asarray(v) for k, v in ep.items() if k in ("narrator_state", "is_first")}
 
 
 def run_until_checkpoint_then_kill(args, run_dir, cwd):
