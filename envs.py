@@ -6,8 +6,10 @@ model sees) and whose ``info["narrator_state"]`` carries the true state the rule
 """
 
 import contextlib
+import copy
 import io
 
+import crafter
 import gymnasium as gym
 import numpy as np
 from minigrid.core.constants import COLOR_TO_IDX, IDX_TO_COLOR, IDX_TO_OBJECT, OBJECT_TO_IDX
@@ -61,6 +63,10 @@ class BabyAIGoToLocal(gym.Env):
     def step(self, action):
         o, _, _, truncated, _ = self.env.step(int(action))  # the mission's reward and termination are dropped
         return minigrid_obs(o), 0.0, False, truncated, {"narrator_state": self._narrator_state()}
+
+    def frame(self) -> np.ndarray:
+        """The room as a picture (RGB), for figures; the world model never sees it."""
+        return self.env.unwrapped.get_frame(highlight=False, tile_size=16)
 
     def objects(self) -> list[tuple[str, str]]:
         """(colour, type) of every object in the layout, for the goals the layout can offer."""
@@ -186,6 +192,10 @@ class Teleporter(gym.Env):
             "direction": gym.spaces.Discrete(4),
         })
 
+    def frame(self) -> np.ndarray:
+        """The grid as a picture (RGB), for figures; the world model never sees it."""
+        return self.env.unwrapped.get_frame(highlight=False, tile_size=16)
+
     def _state(self, teleporter=-1, destination=-1):
         u = self.env.unwrapped
         return np.array([*u.agent_pos, u.agent_dir, teleporter, destination], np.int64)  # see TELEPORT_STATE
@@ -206,9 +216,90 @@ class Teleporter(gym.Env):
         return minigrid_obs(o), float(reward), terminated, truncated, {"narrator_state": self._state(*used)}
 
 
-def make_env(name: str, layout_seed: int = 100) -> gym.Env:
+# ---------------------------------------------------------------------------------------------------------
+# Crafter (paper Section 6.2.1): one fixed world per run, made deterministic, with fast resets
+# ---------------------------------------------------------------------------------------------------------
+
+CRAFTER_ITEMS = tuple(crafter.constants.items)  # health, food, drink, energy, sapling, wood, ... (16)
+CRAFTER_ACHIEVEMENTS = tuple(crafter.constants.achievements)  # collect_coal ... wake_up (22)
+CRAFTER_VIEW = (9, 7)  # the cells the image shows around the player, (x, y)
+# Semantic ids of crafter's SemanticView: materials, then the object types in the order crafter lists them.
+CRAFTER_IDS = {name: i for i, name in enumerate(["none", *crafter.constants.materials, "player", "cow", "zombie",
+                                                 "skeleton", "arrow", "plant"])}
+# Columns of a Crafter narrator state: the 9x7 semantic view (x-major), inventory, achievement counters,
+# facing (dx, dy), sleeping, position (x, y).
+_VIEW_CELLS = CRAFTER_VIEW[0] * CRAFTER_VIEW[1]
+CRAFTER_STATE = {"view": slice(0, _VIEW_CELLS),
+                 "inventory": slice(_VIEW_CELLS, _VIEW_CELLS + 16),
+                 "achievements": slice(_VIEW_CELLS + 16, _VIEW_CELLS + 38),
+                 "facing": slice(_VIEW_CELLS + 38, _VIEW_CELLS + 40),
+                 "sleeping": _VIEW_CELLS + 40,
+                 "position": slice(_VIEW_CELLS + 41, _VIEW_CELLS + 43)}
+
+
+class _OrderedCrafter(crafter.Env):
+    """crafter 1.8.3 picks the creature to despawn from a chunk's ``set``, whose order follows memory addresses,
+    so one world and one action sequence diverge within ~20 steps. Ordered by position (one object per cell),
+    the choice, hence every rollout, repeats within and across processes."""
+
+    def _balance_chunk(self, chunk, objs):
+        super()._balance_chunk(chunk, sorted(objs, key=lambda obj: tuple(obj.pos)))
+
+
+class Crafter(gym.Env):
+    """Crafter with one world per run (``world_seed``), deterministic dynamics and ~1 ms resets.
+
+    - Every reset restores the world of ``world_seed`` as generated (``reset(seed=...)`` never changes it, as
+      BabyAI's layout seed): world generation (~0.8 s) runs once, later resets copy a snapshot of it.
+    - Crafter's reward: +1 the first time an achievement is unlocked in an episode, health change / 10.
+      Terminated on death, truncated at 1,000 steps (the paper's authors' limit). 17 actions.
+    - Observation: the 64x64 RGB frame, rendered once per step (night noise draws from the world's
+      generator, so an extra render would change what happens next).
+    """
+
+    metadata = {"render_modes": []}
+    max_steps = 1000
+
+    def __init__(self, world_seed: int = 0):
+        self.world_seed, self._snapshot, self._env = world_seed, None, None
+        self.action_space = gym.spaces.Discrete(len(crafter.constants.actions))
+        self.observation_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
+
+    def _narrator_state(self) -> np.ndarray:
+        player, (w, h) = self._env._player, CRAFTER_VIEW
+        world = np.pad(self._env._sem_view(), ((w // 2, w // 2), (h // 2, h // 2)))  # 0 ("none") off the map
+        x, y = player.pos
+        return np.concatenate([world[x:x + w, y:y + h].ravel(),  # the view centred on the player
+                               [player.inventory[k] for k in CRAFTER_ITEMS],
+                               [player.achievements[k] for k in CRAFTER_ACHIEVEMENTS],
+                               player.facing, [player.sleeping], player.pos]).astype(np.int64)  # see CRAFTER_STATE
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if self._snapshot is None:
+            env = _OrderedCrafter(seed=self.world_seed, length=self.max_steps)
+            self._snapshot = (env, env.reset())  # the generated world and its first frame
+        env, frame = self._snapshot
+        self._env = copy.deepcopy(env, {id(env._textures): env._textures})  # textures are shared, never copied
+        self._frame = frame.copy()
+        return {"image": self._frame}, {"narrator_state": self._narrator_state()}
+
+    def step(self, action):
+        self._frame, reward, done, info = self._env.step(int(action))
+        terminated = info["discount"] == 0  # death; crafter's other end is the time limit
+        return ({"image": self._frame}, float(reward), bool(terminated), bool(done and not terminated),
+                {"narrator_state": self._narrator_state()})
+
+    def frame(self) -> np.ndarray:
+        """The last observation: rendering again would draw from the world's generator."""
+        return self._frame
+
+
+def make_env(name: str, layout_seed: int = 100, world_seed: int = 0) -> gym.Env:
     if name == "babyai":
         return BabyAIGoToLocal(layout_seed)
     if name == "teleport":
         return Teleporter()
+    if name == "crafter":
+        return Crafter(world_seed)
     raise ValueError(f"unknown environment {name!r}")

@@ -9,7 +9,8 @@ import re
 
 import numpy as np
 
-from envs import GOAL_TYPES, REGIONS, TELEPORT_GOAL, TELEPORTERS, front_object, teleport_distances
+from envs import (CRAFTER_ACHIEVEMENTS, CRAFTER_IDS, CRAFTER_ITEMS, CRAFTER_STATE, CRAFTER_VIEW, GOAL_TYPES, REGIONS,
+                  TELEPORT_GOAL, TELEPORTERS, front_object, teleport_distances)
 
 PAD, BOS, EOS = 0, 1, 2
 SPECIALS = ("<pad>", "<bos>", "<eos>")
@@ -134,3 +135,89 @@ def read_teleports(sentence: str):
     """The (teleporter, destination region) pairs a sentence says, in order; None if it does not parse."""
     match = _TELEPORT_SENTENCE.fullmatch(sentence)
     return None if match is None else re.findall(_TELEPORT_USE, match.group(1))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Crafter: where the agent walks (net compass direction), then everything it does, in time order with
+# counts (an item collected and then used is still said), the creatures it comes next to, health lost (and
+# to what, where the state shows it) or regained, and death. No list of the materials in view and no fixed
+# block of vitals: a sentence says only what changes, so one constant sentence scores low BLEU against
+# narrations of play (benchmark/results/README.md measures it) and a good score means something.
+# ---------------------------------------------------------------------------------------------------------
+
+CRAFTER_DOINGS = {  # achievement counter -> what the agent did (waking up is read from the sleeping flag)
+    "collect_wood": "collect wood", "collect_sapling": "collect a sapling", "collect_stone": "collect stone",
+    "collect_coal": "collect coal", "collect_iron": "collect iron", "collect_diamond": "collect a diamond",
+    "collect_drink": "drink water", "place_table": "place a table", "place_stone": "place stone",
+    "place_furnace": "place a furnace", "place_plant": "plant a sapling", "eat_cow": "eat a cow",
+    "eat_plant": "eat a plant", "defeat_zombie": "defeat a zombie", "defeat_skeleton": "defeat a skeleton",
+    **{f"make_{m}_{tool}": f"make a {m} {tool}" for m in ("wood", "stone", "iron") for tool in ("pickaxe", "sword")}}
+CREATURES = ("cow", "zombie", "skeleton")
+HARMS = ("lose health to a zombie", "lose health to an arrow", "lose health to lava", "lose health from hunger",
+         "lose health from thirst", "lose health from tiredness", "lose health")
+TIMES = {2: "twice", 3: "three times"}  # more than three: "many times"
+COMPASS = {(0, -1): "north", (0, 1): "south", (1, 0): "east", (-1, 0): "west", (1, -1): "north east",
+           (-1, -1): "north west", (1, 1): "south east", (-1, 1): "south west"}
+CRAFTER_VOCAB = Vocab(" ".join(["i will walk stay in place keep sleeping and then die fall asleep wake up",
+                                "regain health come next to a many times", *CRAFTER_DOINGS.values(), *CREATURES,
+                                *HARMS, *TIMES.values(), *COMPASS.values()]).split())
+
+
+def _next_to(view, kind):
+    """Whether a creature (or arrow) is in one of the 8 cells around the player: view (L, 9, 7) -> (L,) bool."""
+    cx, cy = CRAFTER_VIEW[0] // 2, CRAFTER_VIEW[1] // 2
+    return (view[:, cx - 1:cx + 2, cy - 1:cy + 2] == CRAFTER_IDS[kind]).any((1, 2))
+
+
+def _harm(view, inventory, step):
+    """Why health fell on arriving in state t, as far as states t-1 and t show it: view (2, 9, 7) of t-1, t,
+    inventory name -> value at t, step (dx, dy) the move into t."""
+    cx, cy = CRAFTER_VIEW[0] // 2 + step[0], CRAFTER_VIEW[1] // 2 + step[1]
+    if _next_to(view, "zombie").any():
+        return HARMS[0]
+    if _next_to(view, "arrow").any():
+        return HARMS[1]
+    if inventory["health"] == 0 and view[0, cx, cy] == CRAFTER_IDS["lava"]:  # walked into the lava it faced
+        return HARMS[2]
+    for need, harm in zip(("food", "drink", "energy"), HARMS[3:6]):
+        if inventory[need] == 0:
+            return harm
+    return HARMS[6]
+
+
+def narrate_crafter(states: np.ndarray) -> str:
+    """states: (L, 106) Crafter narrator states (envs.CRAFTER_STATE) of consecutive steps, L >= 1."""
+    states = np.asarray(states)
+    view = states[:, CRAFTER_STATE["view"]].reshape(-1, *CRAFTER_VIEW)  # (L, 9, 7)
+    inventory = states[:, CRAFTER_STATE["inventory"]]  # (L, 16)
+    health = inventory[:, CRAFTER_ITEMS.index("health")]  # (L,)
+    achieved = np.diff(states[:, CRAFTER_STATE["achievements"]], axis=0)  # (L-1, 22) new per step
+    asleep = states[:, CRAFTER_STATE["sleeping"]].astype(bool)  # (L,)
+    pos = states[:, CRAFTER_STATE["position"]]  # (L, 2)
+    dx, dy = pos[-1] - pos[0]
+    if asleep.all():
+        sentence = "i will keep sleeping"
+    elif dx == 0 and dy == 0:
+        sentence = "i will stay in place"
+    else:
+        sentence = f"i will walk {COMPASS[int(np.sign(dx)), int(np.sign(dy))]}"
+    near = {c: _next_to(view, c) for c in CREATURES}  # (L,) each
+    events = [f"come next to a {c}" for c in CREATURES if near[c][0]]
+    for t in range(1, len(states)):  # what happened on arriving in state t
+        events += [f"come next to a {c}" for c in CREATURES if near[c][t] and not near[c][:t].any()]
+        if asleep[t] != asleep[t - 1]:
+            events.append("fall asleep" if asleep[t] else "wake up")
+        events += [CRAFTER_DOINGS[a] for a, n in zip(CRAFTER_ACHIEVEMENTS, achieved[t - 1]) if n > 0 and a in CRAFTER_DOINGS]
+        if health[t] < health[t - 1]:
+            events.append(_harm(view[t - 1:t + 1], dict(zip(CRAFTER_ITEMS, inventory[t])), pos[t] - pos[t - 1]))
+        elif health[t] > health[t - 1]:
+            events.append("regain health")
+    said = []  # [event, times]: repeats of one event in a row are merged
+    for e in events:
+        if said and said[-1][0] == e:
+            said[-1][1] += 1
+        else:
+            said.append([e, 1])
+    if said:
+        sentence += " and " + " then ".join(e if n == 1 else f"{e} {TIMES.get(n, 'many times')}" for e, n in said)
+    return sentence + " and die" * bool(health[-1] == 0)

@@ -37,6 +37,7 @@ method, 10-11 run it):
 """
 
 import argparse
+import collections
 import dataclasses
 import functools
 import json
@@ -45,6 +46,7 @@ import math
 import os
 import signal
 import sys
+import textwrap
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -69,18 +71,28 @@ def flag(default, help_text, saved=False, **kw):
     return field(default=default, metadata={"help": help_text, "saved": saved, **kw})
 
 
-ENV_DEFAULTS = {"babyai": {"horizon": 31}, "teleport": {"horizon": 15}}  # a flag given always wins
+ENV_DEFAULTS = {"babyai": {"horizon": 31, "eval_episodes": 10}, "teleport": {"horizon": 15, "eval_episodes": 15},
+                "crafter": {"horizon": 15, "eval_episodes": 15, "window": 16, "eval_steps": 10_000}}  # a flag given wins
+PER_ENV = {k for defaults in ENV_DEFAULTS.values() for k in defaults}
+# --scale paper: DreamerV3's "L" model size (its 2023 paper, ~77M parameters) at the paper's train ratio 512 and
+# 1M env steps, with the translator of the paper's authors; for a GPU. Their own Crafter runs used ~100M
+# parameters with a block-diagonal GRU (deter 6144), which the plain GRU here does not have. A flag given wins.
+PAPER_SCALE = {"deter": 2048, "hidden": 768, "cnn_depth": 64, "stoch": 32, "classes": 32, "d_model": 256,
+               "heads": 2, "ff": 256, "train_every": 2, "env_steps": 1_000_000, "eval_steps": 50_000}
 ONLINE_ONLY, OFFLINE_ONLY = ("env_steps", "prefill", "train_every", "horizon", "actor_lr", "critic_lr", "entropy",
                              "gamma", "lam"), ("explore_steps", "updates")
 
 
 @dataclass
 class Config:
-    env: str = flag("babyai", "babyai (language goals, Algorithm 2) or teleport (online, TVD)", True,
-                    choices=list(ENV_DEFAULTS))
+    env: str = flag("babyai", "babyai (language goals, Algorithm 2), teleport (online, TVD of sampled plans) or "
+                    "crafter (online, plan translation vs execution)", True, choices=list(ENV_DEFAULTS))
     layout_seed: int = flag(100, "BabyAI layout (100 holds each of the paper's four goal objects once)", True)
+    world_seed: int = flag(0, "crafter: the one world of the run, rebuilt by every reset", True)
     seed: int = flag(0, "seed of everything random in training: env, exploration, replay, networks", True)
     device: str = flag("cpu", "torch device, e.g. cpu or cuda")
+    scale: str = flag("laptop", "model sizes: laptop (the defaults, sized for 2 CPU cores) or paper (DreamerV3's L "
+                      "size, train ratio 512, 1M env steps; for --device cuda)", choices=["laptop", "paper"])
     run_dir: str = flag("", "checkpoints and metrics (default runs/babyai-layout<L>, runs/teleport[-detached]-seed<S>)")
     retrain: bool = flag(False, "train anew even if the run directory holds a finished model")
     checkpoint_every: int = flag(250, "updates between resumable checkpoints")
@@ -92,6 +104,7 @@ class Config:
     stoch: int = flag(16, "number of categorical latent groups S in z", True)
     classes: int = flag(16, "classes K per latent group", True)
     hidden: int = flag(256, "width of the MLPs", True)
+    cnn_depth: int = flag(8, "crafter: channels of the first convolution (doubling down to 4x4)", True)
     unimix: float = flag(0.01, "uniform mix into prior and posterior probabilities", True)
     free_bits: float = flag(1.0, "KL free bits (nats, on the KL summed over groups)", True)
     beta_pred: float = flag(1.0, "weight of the prediction (reconstruction, reward, continue) loss", True)
@@ -129,14 +142,13 @@ class Config:
     gamma: float = flag(0.997, "discount", True)
     lam: float = flag(0.95, "lambda of the lambda-returns", True)
     eval_every: int = flag(25, "babyai: policy updates between real-environment evaluations")
-    eval_episodes: int = flag(10, "babyai: real episodes per evaluation")
+    eval_episodes: int = flag(None, "real episodes per evaluation (babyai 10; online 15, the paper's)")
     # online training (Algorithm 1 with acting; research questions 1-3)
     env_steps: int = flag(30_000, "online: env steps of training, prefill included", True)
     prefill: int = flag(2_000, "online: uniform-random steps collected before training starts", True)
     train_every: int = flag(16, "online: env steps per update of world model + translator + actor-critic (train "
                             "ratio = batch * seq-len / train-every replayed steps per env step)", True)
-    tvd_every: int = flag(5_000, "teleport: env steps between evaluations")
-    tvd_episodes: int = flag(15, "teleport: real episodes per evaluation")
+    eval_steps: int = flag(5_000, "online: env steps between evaluations (crafter 10000)")
     tvd_plans: int = flag(30, "teleport: plans with sampled latents drawn from each start state")
     log_every: int = flag(50, "updates between metric lines")
 
@@ -150,14 +162,15 @@ ONLINE_KEYS = tuple(k for k in SAVED if k not in OFFLINE_ONLY)
 def parse_config(argv=None) -> Config:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     for f in dataclasses.fields(Config):
-        per_env = f.name in ENV_DEFAULTS["babyai"]
+        per_env = f.name in PER_ENV
         name, shown = "--" + f.name.replace("_", "-"), "per environment" if per_env else f.default
         kw = {"action": "store_true"} if f.type is bool else {"type": f.type, "choices": f.metadata.get("choices")}
         parser.add_argument(name, default=None, help=f"{f.metadata['help']} (default: {shown})", **kw)
     given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}  # None: not given
-    cfg = Config(**{**ENV_DEFAULTS[given.get("env", Config.env)], **given})
+    preset = PAPER_SCALE if given.get("scale") == "paper" else {}
+    cfg = Config(**{**ENV_DEFAULTS[given.get("env", Config.env)], **preset, **given})
     for f in dataclasses.fields(Config):  # every count is positive
-        if f.type is int and f.name not in ("seed", "layout_seed") and getattr(cfg, f.name) <= 0:
+        if f.type is int and f.name not in ("seed", "layout_seed", "world_seed") and getattr(cfg, f.name) <= 0:
             parser.error(f"--{f.name.replace('_', '-')} must be positive, got {getattr(cfg, f.name)}")
     checks = [(cfg.d_model % cfg.heads == 0, f"--d-model ({cfg.d_model}) must be divisible by --heads ({cfg.heads})"),
               (cfg.max_tokens >= 3, "--max-tokens must be at least 3 (BOS, one word, EOS)"),
@@ -234,11 +247,13 @@ def mlp(inp, hidden, out, layers=1):
         d = hidden
     return nn.Sequential(*mods, nn.Linear(d, out))
 
-# --- Observation encoder and decoder for a symbolic grid (MiniGrid's 7x7x3 egocentric view) -------------
-# Each cell holds (object, colour, state) indices; one-hot is the natural input and a per-cell categorical
-# the natural likelihood (no symlog needed on one-hot inputs). Every pair has the same interface, so a
-# pixel environment swaps in a CNN pair: Encoder(obs_space, hidden, embed) reads the observation entries
-# ``keys`` (B, T, ...) -> (B, T, E); Decoder(obs_space, feat, hidden).nll(feat, obs) -> (B, T).
+# --- Observation encoders and decoders: one pair per kind of observation, one interface -------------------
+# Encoder(obs_space, hidden, embed, depth) reads the observation entries ``keys`` (B, T, ...) -> (B, T, E);
+# Decoder(obs_space, feat, hidden, depth).nll(feat, obs) -> (B, T), the negative log-likelihood of the
+# observation. ``depth`` is the convolutional pair's channel width; the environment's table row picks the pair.
+#
+# A symbolic grid (MiniGrid's 7x7x3 egocentric view): each cell holds (object, colour, state) indices;
+# one-hot is the natural input and a per-cell categorical the natural likelihood (no symlog on one-hot inputs).
 
 GRID_CHANNELS = (11, 6, 3)  # object, colour, state index ranges in MiniGrid
 N_DIRECTIONS = 4
@@ -255,7 +270,7 @@ def grid_cells(obs_space):
 class GridEncoder(nn.Module):
     keys = ("image", "direction")
 
-    def __init__(self, obs_space, hidden, embed):
+    def __init__(self, obs_space, hidden, embed, depth=None):
         super().__init__()
         self.net = mlp(grid_cells(obs_space) * sum(GRID_CHANNELS) + N_DIRECTIONS, hidden, embed, layers=2)
 
@@ -263,7 +278,7 @@ class GridEncoder(nn.Module):
         return self.net(grid_one_hot(obs))  # (B, T, E)
 
 class GridDecoder(nn.Module):
-    def __init__(self, obs_space, feat, hidden):
+    def __init__(self, obs_space, feat, hidden, depth=None):
         super().__init__()
         self.cells = grid_cells(obs_space)
         self.net = mlp(feat, hidden, self.cells * sum(GRID_CHANNELS) + N_DIRECTIONS, layers=2)
@@ -281,6 +296,53 @@ class GridDecoder(nn.Module):
             start += n
         loss = loss - dir_logits.log_softmax(-1).gather(-1, obs["direction"].long().unsqueeze(-1)).squeeze(-1)
         return loss  # (B, T)
+
+# Pixels (Crafter's 64x64 RGB frame), DreamerV3's pair: stride-2 convolutions (kernel 4) with LayerNorm over
+# channels and SiLU halve the image down to 4x4 while the channels double from ``depth``; the decoder is the
+# mirror image, from a linear layer to 4x4 up to the full frame. The likelihood is DreamerV3's: a unit
+# Gaussian on pixels in [0, 1], i.e. the squared error summed over pixels and channels.
+
+class ChannelNorm(nn.LayerNorm):
+    """LayerNorm over the channels of each pixel (N, C, H, W), as DreamerV3 normalises its convolutions."""
+
+    def forward(self, x):
+        return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+def conv_widths(obs_space, depth):
+    """Channels after each stride-2 stage, down to 4x4: 64x64 -> depth * (1, 2, 4, 8)."""
+    return [depth * 2 ** i for i in range(int(math.log2(obs_space["image"].shape[0] // 4)))]
+
+class ConvEncoder(nn.Module):
+    keys = ("image",)
+
+    def __init__(self, obs_space, hidden, embed, depth=16):
+        super().__init__()
+        layers, c = [], obs_space["image"].shape[-1]
+        for width in conv_widths(obs_space, depth):
+            layers += [nn.Conv2d(c, width, 4, 2, 1, bias=False), ChannelNorm(width), nn.SiLU()]
+            c = width
+        self.net, self.out = nn.Sequential(*layers), nn.Linear(c * 16, embed)
+
+    def forward(self, obs):
+        x = obs["image"].flatten(0, 1).permute(0, 3, 1, 2).float() / 255.0 - 0.5  # (B*T, 3, 64, 64)
+        return self.out(self.net(x).flatten(1)).unflatten(0, obs["image"].shape[:2])  # (B, T, E)
+
+class ConvDecoder(nn.Module):
+    def __init__(self, obs_space, feat, hidden, depth=16):
+        super().__init__()
+        widths = conv_widths(obs_space, depth)[::-1]  # depth * (8, 4, 2, 1)
+        self.inp = nn.Linear(feat, widths[0] * 16)
+        layers = []
+        for c, width in zip(widths, widths[1:]):
+            layers += [nn.ConvTranspose2d(c, width, 4, 2, 1, bias=False), ChannelNorm(width), nn.SiLU()]
+        self.net = nn.Sequential(*layers, nn.ConvTranspose2d(widths[-1], obs_space["image"].shape[-1], 4, 2, 1))
+
+    def mean(self, feat):
+        x = self.inp(feat.flatten(0, -2)).unflatten(-1, (-1, 4, 4))  # (n, 8*depth, 4, 4)
+        return (self.net(x) + 0.5).permute(0, 2, 3, 1).unflatten(0, feat.shape[:-1])  # (..., 64, 64, 3) in ~[0, 1]
+
+    def nll(self, feat, obs):
+        return (self.mean(feat) - obs["image"].float() / 255.0).square().sum((-3, -2, -1))  # (B, T)
 
 # --- RSSM (DreamerV3): h_t = f(h_{t-1}, z_{t-1}, a_{t-1});  prior p(z_t | h_t);  posterior q(z_t | h_t, x_t)
 
@@ -413,9 +475,9 @@ class WorldModel(nn.Module):
         super().__init__()
         self.cfg, self.actions, self.vocab = cfg, actions, vocab
         self.feat_size = feat = cfg.deter + cfg.stoch * cfg.classes  # F, the size of s_hat = [h, z]
-        self.encoder = obs_pair[0](obs_space, cfg.hidden, cfg.hidden)
+        self.encoder = obs_pair[0](obs_space, cfg.hidden, cfg.hidden, cfg.cnn_depth)
         self.rssm = RSSM(cfg.hidden, actions, cfg.deter, cfg.stoch, cfg.classes, cfg.hidden, cfg.unimix)
-        self.decoder = obs_pair[1](obs_space, feat, cfg.hidden)
+        self.decoder = obs_pair[1](obs_space, feat, cfg.hidden, cfg.cnn_depth)
         self.reward = TwoHotHead(feat, cfg.hidden)  # trained only where the replay holds rewards
         self.cont = mlp(feat, cfg.hidden, 1, layers=2)  # logit of "not terminal", likewise
         self.translator = Translator(feat, len(vocab), cfg.d_model, cfg.heads, cfg.enc_layers, cfg.dec_layers,
@@ -654,11 +716,11 @@ def record_step(ep, obs, action, reward, terminated, info):
 def finish_episode(ep):
     return {k: np.asarray(v) for k, v in ep.items()}
 
-def explore(env, steps, rng, rewarded, desc="explore"):
+def explore(env, steps, rng, rewarded, desc="explore", episodes_at_most=None):
     """Uniform-random exploration in whole episodes (the env ends them), as a list of episode dicts."""
     episodes, total = [], 0
     with tqdm(total=steps, desc=desc, unit="step", dynamic_ncols=True) as bar:
-        while total < steps:
+        while total < steps and len(episodes) < (episodes_at_most or steps):
             obs, info = env.reset()
             ep, done = start_episode(obs, info, rewarded), False
             while not done and total < steps:
@@ -1073,7 +1135,7 @@ def evaluate_policy(env, wm, actor, goal_obj, horizon, episodes, seed):
     return successes
 
 @torch.no_grad()
-def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_end=None, episodes=1):
+def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_end=None, episodes=1, frames=0):
     """Plan translation vs plan execution (supplementary Algorithm 1, research question 1).
 
     From the posterior of the current real state, imagine ``horizon`` steps with the greedy actor and
@@ -1084,36 +1146,112 @@ def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_en
     plan_lengths_* functions), ``real_end(info)`` ends the real episode beyond the env's own flags (a BabyAI
     mission ends at its goal). A plan's score compares its translation (up to the predicted end) with the
     narration of its execution.
+    Returns the plans (what was said, what happened, where in which episode; the first ``frames`` plans also
+    with the pictures of their execution, ``env.frame()``) and the episodes as records (start_episode's keys).
     """
     _, gen = eval_generators(seed, next(wm.parameters()).device)
-    plans, f = [], PosteriorFilter(wm, gen)
-    for _ in range(episodes):
+    plans, records, f = [], [], PosteriorFilter(wm, gen)
+    for episode in range(episodes):
         obs, info = env.reset()
         f.reset(obs)
-        done = False
+        ep, done = start_episode(obs, info, rewarded=True), False
         while not done:
             feats, actions = wm.rssm.imagine(f.h, f.z, horizon, actor.greedy, gen)  # (1, L+1, F), (1, L)
             n = int(plan_lengths(wm, feats)[0])  # latent states of the plan, up to its predicted end
             said = wm.vocab.decode(wm.translator.greedy(feats[:, :n], torch.tensor([n], device=feats.device))[0])
-            states = [info["narrator_state"]]
+            start, shown = len(ep["is_first"]) - 1, [env.frame()] if len(plans) < frames else None
             for action in actions[0, :n - 1].tolist():
-                obs, _, terminated, truncated, info = env.step(action)
+                obs, reward, terminated, truncated, info = env.step(action)
+                record_step(ep, obs, action, reward, terminated, info)
                 f.step(obs, action)
-                states.append(info["narrator_state"])
+                if shown is not None:
+                    shown.append(env.frame())
                 done = terminated or truncated or bool(real_end and real_end(info))
                 if done:
                     break
             done = done or n - 1 < horizon
-            narration = narrate(np.array(states))
-            plans.append({"steps": len(states) - 1, "plan": said, "narration": narration,
-                          "bleu4": sentence_bleu4(said, narration)})
-    return plans
+            narration = narrate(np.array(ep["narrator_state"][start:]))
+            plans.append({"episode": episode, "start": start, "steps": len(ep["is_first"]) - 1 - start, "plan": said,
+                          "narration": narration, "bleu4": sentence_bleu4(said, narration),
+                          **({"frames": shown} if shown is not None else {})})
+        records.append(finish_episode(ep))
+    return plans, records
 
 def print_plans(plans, note=""):
     """What evaluate_plans found, one plan per two lines: what the agent said, then what happened."""
     print(f"the agent's plan, said before acting  ->  what then happened{' ' + note if note else ''}:")
     for p in plans:
         print(f"  [{p['steps']:2d} steps] {p['plan']}\n             -> {p['narration']}   (BLEU-4 {p['bleu4']:.2f})")
+
+def plan_texts(plans):
+    """The plans without their pictures, for JSON."""
+    return [{k: v for k, v in p.items() if k != "frames"} for p in plans]
+
+def constant_sentence(narrations):
+    """The most frequent narration: the best a translator that always says one sentence could pick."""
+    return collections.Counter(narrations).most_common(1)[0][0]
+
+@torch.no_grad()
+def posterior_window_scores(wm, records, narrate, length):
+    """Translations of the posterior latents of consecutive ``length``-state windows of whole episodes (here the
+    evaluation's, never replayed) vs their narration: BLEU-4 and exact match."""
+    hyps, refs = [], []
+    for ep in records:
+        feat, _, _ = wm.observe(to_torch({k: v[None] for k, v in ep.items()}, wm.encoder.keys, wm.cfg.device))
+        T = feat.shape[1]  # (1, T, F)
+        windows = np.array([(0, s, min(length, T - s)) for s in range(0, T, length)])  # (W, 3)
+        window_feats, lengths = gather_windows(feat, windows, length)  # (W, M, F), (W,)
+        hyps += [wm.vocab.decode(ids) for ids in wm.translator.greedy(window_feats, lengths).cpu()]
+        refs += [narrate(ep["narrator_state"][s:s + n]) for _, s, n in windows]
+    return (float(np.mean([sentence_bleu4(h, r) for h, r in zip(hyps, refs)])),
+            float(np.mean([h == r for h, r in zip(hyps, refs)])))
+
+def achievements_unlocked(record):
+    """Names of the Crafter achievements an episode record unlocked."""
+    counts = record["narrator_state"][-1, envs.CRAFTER_STATE["achievements"]]  # (22,)
+    return [name for name, n in zip(envs.CRAFTER_ACHIEVEMENTS, counts) if n > 0]
+
+def random_policy_episodes(env, episodes, seed):
+    """What a uniform-random policy does in the same env: episode records."""
+    return explore(env, episodes * env.max_steps, np.random.default_rng(seed), True, "random policy", episodes)
+
+@torch.no_grad()
+def evaluate_crafter(env, wm, actor, cfg: Config, seed):
+    """Research question 1 on Crafter: the plan evaluator on ``eval_episodes`` episodes of ``horizon``-step plans
+    (16 latent states, the paper's), the score of one constant sentence on the same narrations, the posterior
+    translations of the evaluation episodes, the evaluation return and achievements beside a random policy's."""
+    plans, records = evaluate_plans(env, wm, actor, narrators.narrate_crafter, cfg.horizon,
+                                    plan_lengths_from_continue, seed, episodes=cfg.eval_episodes)
+    narrations = [p["narration"] for p in plans]
+    constant = constant_sentence(narrations)
+    posterior_bleu4, posterior_exact = posterior_window_scores(wm, records, narrators.narrate_crafter, cfg.horizon + 1)
+    randoms = random_policy_episodes(env, cfg.eval_episodes, seed)
+    unlocked = [achievements_unlocked(r) for r in records]
+    return {"plan_bleu4": float(np.mean([p["bleu4"] for p in plans])),
+            "constant_bleu4": float(np.mean([sentence_bleu4(constant, n) for n in narrations])), "constant": constant,
+            "exact_match": float(np.mean([p["plan"] == p["narration"] for p in plans])), "plans_scored": len(plans),
+            "posterior_bleu4": posterior_bleu4, "posterior_exact_match": posterior_exact,
+            "return": float(np.mean([r["reward"].sum() for r in records])),
+            "achievements": float(np.mean([len(u) for u in unlocked])), "unlocked": sorted(set(sum(unlocked, []))),
+            "random_return": float(np.mean([r["reward"].sum() for r in randoms])),
+            "random_achievements": float(np.mean([len(achievements_unlocked(r)) for r in randoms])),
+            "examples": plan_texts(plans[:5])}
+
+def plot_crafter(evals, path, title):
+    """The paper's Figure 2 (Crafter half), for one run: plan BLEU-4 and evaluation return vs env steps."""
+    plot_curves(evals, "env_steps", [("BLEU-4", [("plan_bleu4", "o-", "plan translation vs execution"),
+                                                 ("posterior_bleu4", "s-", "posterior windows"),
+                                                 ("constant_bleu4", "k--", "one constant sentence")], (0, 1)),
+                                     ("evaluation return", [("return", "o-", "agent"),
+                                                            ("random_return", "k--", "random policy")], None)],
+                path, title)
+
+def crafter_summary(final):
+    return (f"final plan BLEU-4 {final['plan_bleu4']:.2f} (constant sentence {final['constant_bleu4']:.2f}; exact "
+            f"match {100 * final['exact_match']:.0f}%; posterior windows {final['posterior_bleu4']:.2f}), evaluation "
+            f"return {final['return']:.2f} (random policy {final['random_return']:.2f}), achievements unlocked "
+            f"{final['achievements']:.1f} per episode (random {final['random_achievements']:.1f}): "
+            f"{', '.join(final['unlocked']) or 'none'}")
 
 # --- The stochastic evaluation (supplementary Algorithm 2, research question 2) --------------------------
 
@@ -1164,7 +1302,7 @@ def sampled_plan_readings(wm, actor, f, n, horizon, gen):
 
 @torch.no_grad()
 def evaluate_tvd(env, wm, actor, cfg: Config, seed):
-    """The stochastic evaluation and the evaluation return, on the same ``tvd_episodes`` episodes.
+    """The stochastic evaluation and the evaluation return, on the same ``eval_episodes`` episodes.
 
     From each start state, ``tvd_plans`` sampled plans of ``horizon`` steps are read back; TVD per teleporter
     against the truth, averaged over the teleporters they use; then the agent moves on by executing its
@@ -1174,7 +1312,7 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
     rng, gen = eval_generators(seed, cfg.device)
     f = PosteriorFilter(wm, gen)
     per_start, floor, readings_all, returns, examples = [], [], [], [], []
-    for episode in range(cfg.tvd_episodes):
+    for episode in range(cfg.eval_episodes):
         obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)
         f.reset(obs)
         done, ret = False, 0.0
@@ -1204,6 +1342,13 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
             "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
             "examples": examples}
 
+def plot_tvd(evals, path, title):
+    """The paper's Figure 3, for one run."""
+    plot_curves(evals, "env_steps", [("TVD", [("mean_tvd", "o-", "mean TVD (per start state)"),
+                                              ("pooled_tvd", "s-", "pooled over all plans"),
+                                              ("floor_tvd", "k--", "perfect model, same plans")], (0, 1)),
+                                     ("evaluation return", [("return", "o-", None)], (-0.05, 1.05))], path, title)
+
 def tvd_summary(final):
     if final["mean_tvd"] is None:
         return f"final mean TVD: none (no plan used a teleporter), evaluation return {final['return']:.2f}"
@@ -1224,6 +1369,9 @@ class EnvSpec:
     online: bool = False
     evaluate: Callable = None  # online: (eval env, wm, actor, cfg, seed) -> a metric row
     summary: Callable = None  # online: the final metric row -> the last line a run prints
+    figure: str = ""  # online: the file of the run's figure, drawn by plot(evaluation rows, path, title)
+    plot: Callable = None
+    headline: str = ""  # online: the evaluation's main figure, shown on the progress bar
 
 
 ENVS = {
@@ -1233,14 +1381,21 @@ ENVS = {
     "teleport": EnvSpec(make=lambda cfg: envs.make_env("teleport"), narrate=narrators.narrate_teleport,
                         vocab=narrators.TELEPORT_VOCAB, obs_pair=(GridEncoder, GridDecoder),
                         run_name=lambda cfg: f"teleport{'-detached' * cfg.detach_translator}-seed{cfg.seed}",
-                        online=True, evaluate=evaluate_tvd, summary=tvd_summary),
+                        online=True, evaluate=evaluate_tvd, summary=tvd_summary, figure="tvd.png", plot=plot_tvd,
+                        headline="mean_tvd"),
+    "crafter": EnvSpec(make=lambda cfg: envs.make_env("crafter", world_seed=cfg.world_seed),
+                       narrate=narrators.narrate_crafter, vocab=narrators.CRAFTER_VOCAB, obs_pair=(ConvEncoder, ConvDecoder),
+                       run_name=lambda cfg: f"crafter{'-detached' * cfg.detach_translator}-world{cfg.world_seed}"
+                                            f"-seed{cfg.seed}",
+                       online=True, evaluate=evaluate_crafter, summary=crafter_summary, figure="plan_bleu.png",
+                       plot=plot_crafter, headline="plan_bleu4"),
 }
 RESUME = "resume.pt"  # the training state a killed run goes on from, removed when the run finishes
 
 
 def run_files(spec: EnvSpec):
     """The files of a run directory (final checkpoint, metric lines, figure) and the settings it must match."""
-    return (dict(checkpoint="somniloquy.pt", metrics="metrics.jsonl", figure="tvd.png", keys=ONLINE_KEYS) if spec.online
+    return (dict(checkpoint="somniloquy.pt", metrics="metrics.jsonl", figure=spec.figure, keys=ONLINE_KEYS) if spec.online
             else dict(checkpoint="world_model.pt", metrics="wm_metrics.jsonl", figure="wm_losses.png",
                       keys=WORLD_MODEL_KEYS))
 
@@ -1335,7 +1490,7 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
     """Algorithm 1 for every environment. After the random data of ``Run``, online environments act one env
     step at a time with the current policy (lines 2-8) and update every ``train_every`` steps; BabyAI never
     acts (Section 6.1.2) and only updates. An update trains world model + translator (lines 9-20), online
-    also the actor-critic; online, every ``tvd_every`` env steps the environment's evaluation.
+    also the actor-critic; online, every ``eval_steps`` env steps the environment's evaluation.
     Returns the model, its final checkpoint and the checkpoint's path."""
     run = Run(cfg, spec, run_dir, state)
     start = time.time() - run.train_s
@@ -1353,10 +1508,10 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
                 row = run.log.write({"env_steps": run.step, "updates": run.updates, **metrics,
                                      "time_s": time.time() - start})
                 bar.set_postfix(pred=row["loss/pred"], trans=row["loss/trans"])
-        if spec.online and (run.step % cfg.tvd_every == 0 or run.updates == run.total):
+        if spec.online and (run.step % cfg.eval_steps == 0 or run.updates == run.total):
             row = run.log.write({"env_steps": run.step, "updates": run.updates, **run.evaluate(),
                                  "time_s": time.time() - start})
-            bar.set_postfix(tvd=row["mean_tvd"], ret=row["return"])
+            bar.set_postfix({spec.headline: row[spec.headline], "return": row["return"]})
         if due and run.updates % cfg.checkpoint_every == 0 and run.updates < run.total:
             run.train_s = time.time() - start
             run.checkpoint()
@@ -1364,13 +1519,9 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
     files = run_files(spec)
     final, plot_name, keys = files["checkpoint"], files["figure"], files["keys"]
     evals = [r for r in run.log.rows if "return" in r]
-    if spec.online:  # the paper's Figure 3, for this run
-        plot_curves(evals, "env_steps", [("TVD", [("mean_tvd", "o-", "mean TVD (per start state)"),
-                                                  ("pooled_tvd", "s-", "pooled over all plans"),
-                                                  ("floor_tvd", "k--", "perfect model, same plans")], (0, 1)),
-                                         ("evaluation return", [("return", "o-", None)], (-0.05, 1.05))],
-                    os.path.join(run_dir, plot_name),
-                    f"translation gradients {'detached' if cfg.detach_translator else 'on'}")
+    if spec.online:
+        spec.plot(evals, os.path.join(run_dir, plot_name),
+                  f"translation gradients {'detached' if cfg.detach_translator else 'on'}")
     else:
         losses = [(k, [(k, "-", None)], None) for k in run.log.rows[0] if k.startswith("loss/")]
         plot_curves(run.log.rows, "updates", losses, os.path.join(run_dir, plot_name))
@@ -1447,14 +1598,15 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
     plot_curves(log.rows, "update", [("success rate", [("modelled_success", "-", "modelled"), ("real_success", "o-",
                 "real")], (-0.05, 1.05))], os.path.join(out_dir, "success.png"), f"{cfg.goal} ({cfg.reward})",
                 scale={"real_success": cfg.eval_episodes})
-    plans = evaluate_plans(eval_env, wm, ac.actor, spec.narrate, cfg.horizon,
-                           functools.partial(plan_lengths_from_goal, goal_ids=goal_ids), seed=(cfg.seed, 2),
-                           real_end=functools.partial(goal_reached, goal_obj=goal_obj))
+    plans, _ = evaluate_plans(eval_env, wm, ac.actor, spec.narrate, cfg.horizon,
+                              functools.partial(plan_lengths_from_goal, goal_ids=goal_ids), seed=(cfg.seed, 2),
+                              real_end=functools.partial(goal_reached, goal_obj=goal_obj), frames=4)
+    plot_plans(plans, os.path.join(out_dir, "plans.png"), f"{cfg.goal}: what the agent said before acting")
     real = log.rows[-1]["real_success"]
     report = {"goal": cfg.goal, "reward": cfg.reward, "real_success": real, "episodes": cfg.eval_episodes,
               "first_full_success_update": next((r["update"] for r in log.rows
                                                  if r.get("real_success") == cfg.eval_episodes), None),
-              "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plans,
+              "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plan_texts(plans),
               "policy_s": round(time.time() - start, 1)}
     save_atomic({"settings": dataclasses.asdict(cfg), "actor": ac.actor.state_dict(), "critic": ac.critic.state_dict()},
                 os.path.join(out_dir, "policy.pt"))
@@ -1467,19 +1619,22 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
 
 
 def online_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
-    """The environment's evaluation (rerun, from the same seed as the last one in training), the plan-
-    translation BLEU-4 of plans vs their execution, the summary line."""
-    env, actor = spec.make(cfg), Actor(wm.feat_size, wm.actions, cfg.hidden).to(cfg.device)
+    """The environment's evaluation (rerun, from the same seed as the last one in training), a few plans in
+    words and pictures (plans.png), the summary line."""
+    env, actor, run_dir = spec.make(cfg), Actor(wm.feat_size, wm.actions, cfg.hidden).to(cfg.device), os.path.dirname(path)
     actor.load_state_dict(ckpt["actor"])
     final = spec.evaluate(env, wm, actor, cfg, seed=(cfg.seed, 1, ckpt["history"][-1]["env_steps"]))
-    plans = evaluate_plans(env, wm, actor, spec.narrate, cfg.horizon, plan_lengths_from_continue, seed=(cfg.seed, 2),
-                           episodes=3)
-    report = {**final, "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plans}
-    with open(os.path.join(os.path.dirname(path), "report.json"), "w") as f:
+    plans, _ = evaluate_plans(env, wm, actor, spec.narrate, cfg.horizon, plan_lengths_from_continue, seed=(cfg.seed, 2),
+                              episodes=3, frames=4)
+    plot_plans(plans, os.path.join(run_dir, "plans.png"), "what the agent said before acting, and what then happened")
+    scored = "plan_bleu4" in final  # deterministic: the evaluation scored its plans; stochastic: only informative
+    report = {"plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), **final, "example_plans": plan_texts(plans)}
+    with open(os.path.join(run_dir, "report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    print_plans(plans[:4], "(stochastic: they may differ)")
-    print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (informative: outcomes are random); report.json, "
-          f"metrics.jsonl and tvd.png in {os.path.dirname(path)}")
+    print_plans(plans[:4], "" if scored else "(stochastic: they may differ)")
+    if not scored:
+        print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (informative: outcomes are random)")
+    print(f"report.json, metrics.jsonl, {spec.figure} and plans.png in {run_dir}")
     print(spec.summary(final))
 
 
@@ -1551,7 +1706,8 @@ class MetricLog:
         open(path, "w").close()
 
     def write(self, row):
-        row = {k: round(float(v), 5) if isinstance(v, (float, torch.Tensor)) else v for k, v in row.items()}
+        row = {k: round(float(v.detach() if torch.is_tensor(v) else v), 5) if isinstance(v, (float, torch.Tensor))
+               else v for k, v in row.items()}
         self.rows.append(row)
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")
@@ -1584,6 +1740,27 @@ def plot_curves(rows, x, panels, path, title="", scale=None):
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+def plot_plans(plans, path, title, rows=4):
+    """What the agent says before it acts: for the first plans that hold pictures, the frames of the plan's
+    execution in a row, the translation of the plan above them and the narration of the execution below."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    shown = [p for p in plans if "frames" in p][:rows]
+    if not shown:
+        return
+    fig, axes = plt.subplots(len(shown), 1, figsize=(16, 2.2 * len(shown)), squeeze=False)
+    for ax, p in zip(axes[:, 0], shown):
+        ax.imshow(np.concatenate(p["frames"], 1))  # (H, n*W, 3): s_0 .. s_n side by side
+        ax.set_xticks([]), ax.set_yticks([])
+        ax.set_title(textwrap.shorten(f"said: {p['plan']}", 190), fontsize=9, loc="left")
+        ax.set_xlabel(textwrap.shorten(f"happened: {p['narration']}   (BLEU-4 {p['bleu4']:.2f})", 190), fontsize=9,
+                      loc="left")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
     plt.close(fig)
 
 class CheckpointMismatch(Exception):
@@ -1622,7 +1799,7 @@ def load_world_model(path, cfg: Config, spec: EnvSpec, adopt=False, keys=WORLD_M
     explicitly named checkpoint): then its settings replace cfg's, and only another environment or layout is
     refused. Returns the model, the checkpoint and the config in force."""
     ckpt = read_checkpoint(path, cfg.device)
-    diff = settings_diff(ckpt["settings"], cfg, ("env", "layout_seed") if adopt else keys)
+    diff = settings_diff(ckpt["settings"], cfg, ("env", "layout_seed", "world_seed") if adopt else keys)
     if diff:
         raise CheckpointMismatch(f"{path} was trained with other settings: " + ", ".join(diff)
                                  + ("" if adopt else ". Pass --retrain to replace it or --run-dir to keep both."))

@@ -600,17 +600,18 @@ def test_plan_evaluation_stops_where_the_model_or_the_episode_ends():
     env = envs.make_env("babyai")
     actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
     whole_plan = lambda wm, feats: torch.tensor([feats.shape[1]])  # noqa: E731  the model never predicts an end
-    full = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, whole_plan, seed=0)
+    full, records = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, whole_plan, seed=0)
+    assert len(records) == 1 and len(records[0]["is_first"]) == 1 + sum(p["steps"] for p in full)
     assert [p["steps"] for p in full] == [15, 15, 15, 15, 4]  # the env's 64-step limit ends the last one
     for p in full:
         assert 0 <= p["bleu4"] <= 1 and len(p["narration"].split()) >= 4
-    predicted = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, lambda wm, feats: torch.tensor([7]), seed=0)
+    predicted, _ = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, lambda wm, feats: torch.tensor([7]), seed=0)
     assert [p["steps"] for p in predicted] == [6]  # the model predicts the end after 6 steps (7 latent states)
-    last = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, lambda wm, feats: torch.tensor([15]), seed=0)
+    last, _ = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, lambda wm, feats: torch.tensor([15]), seed=0)
     assert [p["steps"] for p in last] == [14]  # an end predicted at the plan's last step but one still ends it
     steps = iter(range(1, 100))
-    real = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, whole_plan, seed=0,
-                            real_end=lambda info: next(steps) == 20)
+    real, _ = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, whole_plan, seed=0,
+                               real_end=lambda info: next(steps) == 20)
     assert [p["steps"] for p in real] == [15, 5]  # the real episode ends at its 20th step
 
 
@@ -624,7 +625,7 @@ def test_predicted_plan_ends_from_the_continue_head_and_from_the_goal():
 
 
 TINY_TELEPORT = ["--env", "teleport", "--env-steps", "600", "--prefill", "200", "--train-every", "8",
-                 "--tvd-every", "300", "--tvd-episodes", "2", "--tvd-plans", "4", "--log-every", "10",
+                 "--eval-steps", "300", "--eval-episodes", "2", "--tvd-plans", "4", "--log-every", "10",
                  "--max-tokens", "40", "--checkpoint-every", "2"]
 
 
@@ -781,7 +782,7 @@ def test_two_tiny_runs_with_one_seed_write_identical_metrics(tmp_path, teleport_
 
 
 def test_evaluation_settings_leave_the_training_run_untouched(tmp_path, teleport_run):
-    result = run_cli(*TINY, *TINY_TELEPORT, "--tvd-plans", "7", "--tvd-every", "200", "--tvd-episodes", "1",
+    result = run_cli(*TINY, *TINY_TELEPORT, "--tvd-plans", "7", "--eval-steps", "200", "--eval-episodes", "1",
                      "--run-dir", str(tmp_path / "tp"), cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     a, b = ([r for r in metric_rows(os.path.join(d, "metrics.jsonl")) if "loss/trans" in r]
@@ -897,3 +898,224 @@ def test_retrain_gives_up_an_interrupted_run_with_other_settings(tmp_path):
     fresh = run_cli(*TINY, "--retrain", "--run-dir", str(run_dir), cwd=tmp_path)
     assert fresh.returncode == 0 and "going on" not in fresh.stdout, fresh.stderr
     assert not (run_dir / "resume.pt").exists() and (run_dir / "world_model.pt").exists()
+
+
+# --- Crafter -----------------------------------------------------------------------------------------------
+
+def crafter_rollout(env, actions):
+    """Frames and narrator states of one action sequence from reset, a step each (a new episode where one ends)."""
+    obs, info = env.reset()
+    frames, states = [obs["image"]], [info["narrator_state"]]
+    for a in actions:
+        obs, _, terminated, truncated, info = env.step(int(a))
+        frames.append(obs["image"]), states.append(info["narrator_state"])
+        if terminated or truncated:
+            env.reset()
+    return np.array(frames), np.array(states)
+
+
+CRAFTER_DIGEST = """
+import hashlib, sys, numpy as np
+sys.path.insert(0, {root!r})
+import envs, test_somniloquy as T
+frames, states = T.crafter_rollout(envs.Crafter(3), np.random.default_rng(7).integers(17, size=500))
+print(hashlib.sha256(frames.tobytes() + states.tobytes()).hexdigest())
+"""
+
+
+def crafter_digest_in_a_new_process():
+    code = CRAFTER_DIGEST.format(root=os.path.abspath("."))
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120).stdout.strip()
+
+
+def test_crafter_is_deterministic_within_and_across_processes():
+    import hashlib
+    actions = np.random.default_rng(7).integers(17, size=500)
+    a, b = crafter_rollout(envs.Crafter(3), actions), crafter_rollout(envs.Crafter(3), actions)
+    assert (a[0] == b[0]).all() and (a[1] == b[1]).all()
+    assert len({tuple(s[envs.CRAFTER_STATE["position"]]) for s in a[1]}) > 20  # it did go places
+    digest = hashlib.sha256(a[0].tobytes() + a[1].tobytes()).hexdigest()
+    assert crafter_digest_in_a_new_process() == digest
+
+
+def test_crafter_keeps_one_world_whatever_the_reset_seed():
+    env = envs.Crafter(5)
+    first, _ = env.reset(seed=1)
+    for _ in range(30):
+        env.step(3)
+    again, _ = env.reset(seed=2)
+    assert (first["image"] == again["image"]).all()
+    other, _ = envs.Crafter(6).reset(seed=1)
+    assert (first["image"] != other["image"]).any()
+
+
+def test_crafter_snapshot_reset_gives_the_rollout_of_a_real_reset():
+    actions = np.random.default_rng(2).integers(17, size=300)
+    env = envs.Crafter(4)
+    crafter_rollout(env, actions[:100])  # play a while, so the restored world is not just the untouched one
+    frames, _ = crafter_rollout(env, actions)  # a reset restored from the snapshot
+    real = envs._OrderedCrafter(seed=4, length=envs.Crafter.max_steps)  # world generation itself
+    expected = [real.reset()]
+    for a in actions:  # one episode: crafter's own next reset would generate another world
+        frame, _, done, _ = real.step(int(a))
+        expected.append(frame)
+        if done:
+            break
+    assert len(expected) > 100 and (frames[:len(expected)] == np.array(expected)).all()
+
+
+def test_crafter_passes_the_gymnasium_env_checker():
+    from gymnasium.utils.env_checker import check_env
+    env = envs.Crafter(0)
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset()
+    assert obs["image"].shape == (64, 64, 3) and obs["image"].dtype == np.uint8 and env.action_space.n == 17
+    assert set(obs) == {"image"} and info["narrator_state"].shape == (106,)
+
+
+def test_crafter_terminates_on_death_and_truncates_at_the_time_limit():
+    env = envs.Crafter(0)
+    env.max_steps = 1000
+    env.reset()
+    env._env._player.health = 0
+    _, _, terminated, truncated, info = env.step(0)
+    assert terminated and not truncated
+    assert narrators.narrate_crafter(np.array([info["narrator_state"]] * 2)).endswith("and die")
+    env.reset()
+    env._env._length = 20
+    flags = [env.step(0)[2:4] for _ in range(20)]
+    assert flags[-1] == (False, True) and not any(t or u for t, u in flags[:-1])
+    first, _ = env.reset()
+    _, reward, _, _, _ = env.step(5)  # the reward of crafter itself: here health unchanged, nothing unlocked
+    assert reward == 0.0
+
+
+def crafter_state(**changes):
+    """A narrator state on grass at (32, 32), facing south, full vitals, nothing collected; ``view`` maps
+    (dx, dy) offsets from the player to semantic names, the other keys set inventory items or achievements."""
+    s = np.zeros(106, np.int64)
+    view = np.full(envs.CRAFTER_VIEW, envs.CRAFTER_IDS["grass"])
+    view[4, 3] = envs.CRAFTER_IDS["player"]
+    for (dx, dy), name in changes.pop("view", {}).items():
+        view[4 + dx, 3 + dy] = envs.CRAFTER_IDS[name]
+    s[envs.CRAFTER_STATE["view"]] = view.ravel()
+    inventory = {k: 9 if k in ("health", "food", "drink", "energy") else 0 for k in envs.CRAFTER_ITEMS}
+    achieved = dict.fromkeys(envs.CRAFTER_ACHIEVEMENTS, 0)
+    for k, v in changes.items():
+        (inventory if k in inventory else achieved)[k] = v
+    s[envs.CRAFTER_STATE["inventory"]] = list(inventory.values())
+    s[envs.CRAFTER_STATE["achievements"]] = list(achieved.values())
+    s[envs.CRAFTER_STATE["facing"]] = (0, 1)
+    s[envs.CRAFTER_STATE["position"]] = changes.get("position", (32, 32))
+    return s
+
+
+def at(state, x, y, sleeping=False):
+    state = state.copy()
+    state[envs.CRAFTER_STATE["position"]] = (x, y)
+    state[envs.CRAFTER_STATE["sleeping"]] = sleeping
+    return state
+
+
+def test_crafter_narrator_on_scripted_trajectories():
+    narrate = narrators.narrate_crafter
+    wood = [crafter_state(), crafter_state(wood=1, collect_wood=1), crafter_state(wood=2, collect_wood=2)]
+    table = wood + [crafter_state(collect_wood=2, place_table=1)]  # the wood is used up: both are still said
+    pickaxe = [crafter_state(wood=1), crafter_state(wood_pickaxe=1, make_wood_pickaxe=1)]
+    assert narrate(wood) == "i will stay in place and collect wood twice"
+    assert narrate(table) == "i will stay in place and collect wood twice then place a table"
+    assert narrate(pickaxe) == "i will stay in place and make a wood pickaxe"
+    water = [crafter_state(drink=5), crafter_state(drink=6, collect_drink=1)]
+    assert narrate([at(s, 32, 32 - i) for i, s in enumerate(water)]) == "i will walk north and drink water"
+    cow = [crafter_state(), crafter_state(view={(1, 0): "cow"}), crafter_state(food=9, eat_cow=1)]
+    assert narrate([at(s, 32 + i, 32 + i) for i, s in enumerate(cow)]) == \
+        "i will walk south east and come next to a cow then eat a cow"
+    sleep = [at(crafter_state(energy=3), 32, 32), at(crafter_state(energy=3), 32, 32, True),
+             at(crafter_state(energy=9), 32, 32, True), at(crafter_state(energy=9, wake_up=1), 32, 32)]
+    assert narrate(sleep) == "i will stay in place and fall asleep then wake up"
+    assert narrate(sleep[1:3]) == "i will keep sleeping"
+    zombie = [crafter_state(), crafter_state(view={(0, -1): "zombie"}), crafter_state(view={(0, -1): "zombie"}, health=7),
+              crafter_state(view={(0, -1): "zombie"}, health=5), crafter_state(defeat_zombie=1, health=5)]
+    assert narrate(zombie) == ("i will stay in place and come next to a zombie then lose health to a zombie twice "
+                               "then defeat a zombie")
+    hunger = [crafter_state(food=0), crafter_state(food=0, health=8), crafter_state(food=0, health=0)]
+    assert narrate(hunger) == "i will stay in place and lose health from hunger twice and die"
+    lava = [crafter_state(view={(1, 0): "lava"}), at(crafter_state(health=0), 33, 32)]
+    assert narrate(lava) == "i will walk east and lose health to lava and die"
+    assert narrate([at(crafter_state(health=5), 32, 32), at(crafter_state(health=6), 31, 32)]) == \
+        "i will walk west and regain health"
+
+
+def test_crafter_narrator_says_at_least_4_words_from_its_closed_vocabulary():
+    env, rng = envs.Crafter(1), np.random.default_rng(0)
+    _, states = crafter_rollout(env, rng.integers(17, size=2000))
+    said = set()
+    for start in rng.integers(0, len(states) - 16, size=400):
+        sentence = narrators.narrate_crafter(states[start:start + rng.integers(1, 17)])
+        assert len(sentence.split()) >= 4
+        narrators.CRAFTER_VOCAB.encode(sentence)  # a word outside the vocabulary raises KeyError
+        said.add(sentence)
+    assert len(said) > 40  # the narrations vary: one constant sentence cannot match them
+
+
+def test_conv_encoder_decoder_shapes_and_gradients():
+    space = envs.Crafter(0).observation_space
+    enc, dec = S.ConvEncoder(space, 32, 24, depth=4), S.ConvDecoder(space, 40, 32, depth=4)
+    assert [m.out_channels for m in enc.net if isinstance(m, torch.nn.Conv2d)] == [4, 8, 16, 32]  # 64 -> 4x4
+    obs = {"image": torch.randint(0, 256, (2, 3, 64, 64, 3), dtype=torch.uint8)}
+    embed = enc(obs)
+    assert embed.shape == (2, 3, 24)
+    feat = torch.randn(2, 3, 40)
+    assert dec.mean(feat).shape == (2, 3, 64, 64, 3)
+    nll = dec.nll(feat, obs)
+    assert nll.shape == (2, 3)
+    (nll.mean() + embed.square().mean()).backward()
+    for name, p in [*enc.named_parameters(), *dec.named_parameters()]:
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    # the likelihood is DreamerV3's: the squared error of pixels in [0, 1], summed
+    target = dec.mean(feat).detach().clamp(0, 1)
+    obs_exact = {"image": (target * 255).round().to(torch.uint8)}
+    assert dec.nll(feat, obs_exact).max() < 0.01 * nll.min()
+
+
+def test_the_paper_scale_preset_builds_on_cpu():
+    cfg = S.parse_config(["--env", "crafter", "--scale", "paper"])
+    assert (cfg.deter, cfg.cnn_depth, cfg.train_every, cfg.env_steps) == (S.PAPER_SCALE["deter"],
+            S.PAPER_SCALE["cnn_depth"], 2, 1_000_000)
+    import dataclasses
+    with torch.device("meta"):  # sizes only: no memory for the weights
+        wm = S.make_world_model(S.ENVS["crafter"], envs.Crafter(0), dataclasses.replace(cfg, device="meta"))
+    assert 50e6 < sum(p.numel() for p in wm.parameters()) < 200e6
+    assert S.parse_config(["--env", "crafter", "--scale", "paper", "--deter", "512"]).deter == 512  # a flag wins
+
+
+TINY_CRAFTER = ["--env", "crafter", "--env-steps", "400", "--prefill", "200", "--train-every", "10",
+                "--eval-steps", "400", "--eval-episodes", "1", "--log-every", "10", "--max-tokens", "40",
+                "--cnn-depth", "4", "--horizon", "5", "--window", "8"]
+
+
+def test_crafter_smoke_run_trains_online_scores_plans_and_refuses(tmp_path):
+    run_dir = str(tmp_path / "cr")
+    first = run_cli(*TINY, *TINY_CRAFTER, "--run-dir", run_dir, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    last = first.stdout.strip().splitlines()[-1]
+    assert last.startswith("final plan BLEU-4") and "constant sentence" in last and "random policy" in last
+    assert "said before acting" in first.stdout
+    for name in ("somniloquy.pt", "metrics.jsonl", "plan_bleu.png", "plans.png", "report.json"):
+        assert os.path.exists(os.path.join(run_dir, name)), name
+    evals = [r for r in map(json.loads, open(os.path.join(run_dir, "metrics.jsonl"))) if "plan_bleu4" in r]
+    assert [r["env_steps"] for r in evals] == [400] and 0 <= evals[0]["constant_bleu4"] <= 1
+    again = run_cli(*TINY, *TINY_CRAFTER, "--run-dir", run_dir, cwd=tmp_path)
+    assert again.returncode == 0 and "reusing the trained run" in again.stdout, again.stderr
+    for args in (["--env", "teleport", "--world-model", os.path.join(run_dir, "somniloquy.pt")],
+                 [*TINY_CRAFTER, "--world-seed", "1", "--world-model", os.path.join(run_dir, "somniloquy.pt")]):
+        refused = run_cli(*TINY, *args, cwd=tmp_path)
+        assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
+
+
+@pytest.mark.parametrize("args", [["--env", "minecraft"], ["--env", "crafter", "--world-seed", "one"],
+                                  ["--env", "crafter", "--world-seed", "1.5"]])
+def test_crafter_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
+    result = run_cli(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr and "error" in result.stderr
+    assert not os.path.exists(tmp_path / "run")
