@@ -207,7 +207,8 @@ def narrate_crafter(states: np.ndarray) -> str:
         events += [f"come next to a {c}" for c in CREATURES if near[c][t] and not near[c][:t].any()]
         if asleep[t] != asleep[t - 1]:
             events.append("fall asleep" if asleep[t] else "wake up")
-        events += [CRAFTER_DOINGS[a] for a, n in zip(CRAFTER_ACHIEVEMENTS, achieved[t - 1]) if n > 0 and a in CRAFTER_DOINGS]
+        events += [CRAFTER_DOINGS[a] for a, n in zip(CRAFTER_ACHIEVEMENTS, achieved[t - 1])
+                   if n > 0 and a in CRAFTER_DOINGS]
         if health[t] < health[t - 1]:
             events.append(_harm(view[t - 1:t + 1], dict(zip(CRAFTER_ITEMS, inventory[t])), pos[t] - pos[t - 1]))
         elif health[t] > health[t - 1]:

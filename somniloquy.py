@@ -14,6 +14,7 @@ Run:
     python somniloquy.py --env babyai                               # 50K random steps -> world model
     python somniloquy.py --env babyai --goal "go to the blue ball"  # ... then a policy for the goal
     python somniloquy.py --env teleport                             # online training, TVD of sampled plans
+    python somniloquy.py --env crafter                              # online on pixels, plans vs their execution
 A run killed part-way goes on from its last checkpoint when started again with the same command.
 
 Shape letters in comments (one meaning each):
@@ -25,13 +26,13 @@ Shape letters in comments (one meaning each):
 Contents (in the paper's order, leaves first: the translator of 4 is part of 3's WorldModel; 1-9 are the whole
 method, 10-11 run it):
     1. Config             2. Math helpers (symlog, two-hot, lambda-return)
-    3. World model (Section 3): grid encoder/decoder, LayerNorm GRU, RSSM, heads, KL balancing, WorldModel,
-       the posterior filter of Algorithm 1 lines 4-5
+    3. World model (Section 3): grid and pixel encoder/decoder pairs, LayerNorm GRU, RSSM, heads, KL balancing,
+       WorldModel, the posterior filter of Algorithm 1 lines 4-5
     4. Translator (Section 4): f_phi, T_enc, T_dec, greedy decoding with a key/value cache
     5. Data (Algorithm 1 lines 3-7, 10, 14-15): episode records, exploration, Replay, translation windows
     6. The Algorithm 1 update       7. DreamerV3 actor-critic, also from replayed posterior states
     8. Algorithm 2 (Section 5): entailment, first-hit / naive / extrinsic rewards, a plan's predicted end
-    9. Evaluators (Section 6.1): held-out windows, real success, plans vs execution, TVD
+    9. Evaluators (Section 6.1): held-out windows, real success, plans vs execution (Crafter), TVD
    10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main()
    11. Plumbing: metric rows, plots, checkpoints
 """
@@ -71,8 +72,9 @@ def flag(default, help_text, saved=False, **kw):
     return field(default=default, metadata={"help": help_text, "saved": saved, **kw})
 
 
-ENV_DEFAULTS = {"babyai": {"horizon": 31, "eval_episodes": 10}, "teleport": {"horizon": 15, "eval_episodes": 15},
-                "crafter": {"horizon": 15, "eval_episodes": 15, "window": 16, "eval_steps": 10_000}}  # a flag given wins
+ENV_DEFAULTS = {"babyai": {"horizon": 31, "eval_episodes": 10},  # a flag given always wins
+                "teleport": {"horizon": 15, "eval_episodes": 15},
+                "crafter": {"horizon": 15, "eval_episodes": 15, "window": 16, "eval_steps": 10_000}}
 PER_ENV = {k for defaults in ENV_DEFAULTS.values() for k in defaults}
 # --scale paper: DreamerV3's "L" model size (its 2023 paper, ~77M parameters) at the paper's train ratio 512 and
 # 1M env steps, with the translator of the paper's authors; for a GPU. Their own Crafter runs used ~100M
@@ -93,7 +95,8 @@ class Config:
     device: str = flag("cpu", "torch device, e.g. cpu or cuda")
     scale: str = flag("laptop", "model sizes: laptop (the defaults, sized for 2 CPU cores) or paper (DreamerV3's L "
                       "size, train ratio 512, 1M env steps; for --device cuda)", choices=["laptop", "paper"])
-    run_dir: str = flag("", "checkpoints and metrics (default runs/babyai-layout<L>, runs/teleport[-detached]-seed<S>)")
+    run_dir: str = flag("", "checkpoints and metrics (default runs/babyai-layout<L>, runs/teleport[-detached]-seed<S>, "
+                        "runs/crafter[-detached]-world<W>-seed<S>)")
     retrain: bool = flag(False, "train anew even if the run directory holds a finished model")
     checkpoint_every: int = flag(250, "updates between resumable checkpoints")
     # data (Section 6.1.2: 50K steps of a uniform random policy, no reward, no termination)
@@ -1135,11 +1138,12 @@ def evaluate_policy(env, wm, actor, goal_obj, horizon, episodes, seed):
     return successes
 
 @torch.no_grad()
-def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_end=None, episodes=1, frames=0):
+def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_end=None, episodes=1, frames=0,
+                   sample=False):
     """Plan translation vs plan execution (supplementary Algorithm 1, research question 1).
 
-    From the posterior of the current real state, imagine ``horizon`` steps with the greedy actor and
-    translate the plan (what the agent says before acting); execute the same actions open-loop in the real
+    From the posterior of the current real state, imagine ``horizon`` steps with the greedy actor (``sample``:
+    the policy's sampled actions, as DreamerV3 acts) and translate the plan (what the agent says before acting); execute the same actions open-loop in the real
     env and narrate the real states; score sentence BLEU-4; start the next plan from the new real state.
     As in the paper, this repeats "until either the episode actually terminates, or the world model predicts
     the episode terminates": ``plan_lengths(wm, feats)`` says where the model predicts the end (one of the
@@ -1151,12 +1155,13 @@ def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_en
     """
     _, gen = eval_generators(seed, next(wm.parameters()).device)
     plans, records, f = [], [], PosteriorFilter(wm, gen)
+    policy = functools.partial(actor.sample, generator=gen) if sample else actor.greedy
     for episode in range(episodes):
         obs, info = env.reset()
         f.reset(obs)
         ep, done = start_episode(obs, info, rewarded=True), False
         while not done:
-            feats, actions = wm.rssm.imagine(f.h, f.z, horizon, actor.greedy, gen)  # (1, L+1, F), (1, L)
+            feats, actions = wm.rssm.imagine(f.h, f.z, horizon, policy, gen)  # (1, L+1, F), (1, L)
             n = int(plan_lengths(wm, feats)[0])  # latent states of the plan, up to its predicted end
             said = wm.vocab.decode(wm.translator.greedy(feats[:, :n], torch.tensor([n], device=feats.device))[0])
             start, shown = len(ep["is_first"]) - 1, [env.frame()] if len(plans) < frames else None
@@ -1384,7 +1389,8 @@ ENVS = {
                         online=True, evaluate=evaluate_tvd, summary=tvd_summary, figure="tvd.png", plot=plot_tvd,
                         headline="mean_tvd"),
     "crafter": EnvSpec(make=lambda cfg: envs.make_env("crafter", world_seed=cfg.world_seed),
-                       narrate=narrators.narrate_crafter, vocab=narrators.CRAFTER_VOCAB, obs_pair=(ConvEncoder, ConvDecoder),
+                       narrate=narrators.narrate_crafter, vocab=narrators.CRAFTER_VOCAB,
+                       obs_pair=(ConvEncoder, ConvDecoder),
                        run_name=lambda cfg: f"crafter{'-detached' * cfg.detach_translator}-world{cfg.world_seed}"
                                             f"-seed{cfg.seed}",
                        online=True, evaluate=evaluate_crafter, summary=crafter_summary, figure="plan_bleu.png",
@@ -1395,7 +1401,8 @@ RESUME = "resume.pt"  # the training state a killed run goes on from, removed wh
 
 def run_files(spec: EnvSpec):
     """The files of a run directory (final checkpoint, metric lines, figure) and the settings it must match."""
-    return (dict(checkpoint="somniloquy.pt", metrics="metrics.jsonl", figure=spec.figure, keys=ONLINE_KEYS) if spec.online
+    return (dict(checkpoint="somniloquy.pt", metrics="metrics.jsonl", figure=spec.figure, keys=ONLINE_KEYS)
+            if spec.online
             else dict(checkpoint="world_model.pt", metrics="wm_metrics.jsonl", figure="wm_losses.png",
                       keys=WORLD_MODEL_KEYS))
 
@@ -1618,12 +1625,15 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
     return report
 
 
-def online_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
-    """The environment's evaluation (rerun, from the same seed as the last one in training), a few plans in
-    words and pictures (plans.png), the summary line."""
-    env, actor, run_dir = spec.make(cfg), Actor(wm.feat_size, wm.actions, cfg.hidden).to(cfg.device), os.path.dirname(path)
+def online_report(cfg: Config, spec: EnvSpec, wm, ckpt, path, trained):
+    """The environment's final evaluation (that of training, or, for a reused run, rerun from the same seed: other
+    evaluation flags may apply), a few plans in words and pictures (plans.png), the summary line."""
+    env, run_dir = spec.make(cfg), os.path.dirname(path)
+    actor = Actor(wm.feat_size, wm.actions, cfg.hidden).to(cfg.device)
     actor.load_state_dict(ckpt["actor"])
-    final = spec.evaluate(env, wm, actor, cfg, seed=(cfg.seed, 1, ckpt["history"][-1]["env_steps"]))
+    final = ckpt["history"][-1]
+    if not trained:
+        final = spec.evaluate(env, wm, actor, cfg, seed=(cfg.seed, 1, final["env_steps"]))
     plans, _ = evaluate_plans(env, wm, actor, spec.narrate, cfg.horizon, plan_lengths_from_continue, seed=(cfg.seed, 2),
                               episodes=3, frames=4)
     plot_plans(plans, os.path.join(run_dir, "plans.png"), "what the agent said before acting, and what then happened")
@@ -1679,7 +1689,7 @@ def main(argv=None):
             wm, ckpt, path = train(cfg, spec, run_dir, path if found == "resume" else None)
         wm.eval().requires_grad_(False)
         if spec.online:
-            online_report(cfg, spec, wm, ckpt, path)
+            online_report(cfg, spec, wm, ckpt, path, trained=found != "finished")
         else:
             world_model_report(cfg, spec, wm, ckpt, path)
             if cfg.goal is not None:

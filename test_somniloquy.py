@@ -1034,8 +1034,9 @@ def test_crafter_narrator_on_scripted_trajectories():
              at(crafter_state(energy=9), 32, 32, True), at(crafter_state(energy=9, wake_up=1), 32, 32)]
     assert narrate(sleep) == "i will stay in place and fall asleep then wake up"
     assert narrate(sleep[1:3]) == "i will keep sleeping"
-    zombie = [crafter_state(), crafter_state(view={(0, -1): "zombie"}), crafter_state(view={(0, -1): "zombie"}, health=7),
-              crafter_state(view={(0, -1): "zombie"}, health=5), crafter_state(defeat_zombie=1, health=5)]
+    near = {(0, -1): "zombie"}
+    zombie = [crafter_state(), crafter_state(view=near), crafter_state(view=near, health=7),
+              crafter_state(view=near, health=5), crafter_state(defeat_zombie=1, health=5)]
     assert narrate(zombie) == ("i will stay in place and come next to a zombie then lose health to a zombie twice "
                                "then defeat a zombie")
     hunger = [crafter_state(food=0), crafter_state(food=0, health=8), crafter_state(food=0, health=0)]

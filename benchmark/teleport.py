@@ -16,74 +16,21 @@ time the default run alone).
 import argparse
 import json
 import os
-import platform
 import resource
-import subprocess
-import sys
-import time
 
-import numpy as np
-import torch
+from online_runs import SETTINGS, machine, mean_std, plot_settings, run_all
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
-SETTINGS = {"gradients on": [], "detached": ["--detach-translator"]}
 
 
-def launch(setting, seed, extra, threads):
-    run_dir = os.path.join("runs", "benchmark-teleport", f"{setting.replace(' ', '-')}-seed{seed}")
-    cmd = [sys.executable, "somniloquy.py", "--env", "teleport", "--seed", str(seed), "--retrain",
-           "--run-dir", run_dir, *SETTINGS[setting], *extra]
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)} if threads else None
-    os.makedirs(run_dir, exist_ok=True)
-    log = open(os.path.join(run_dir, "stdout.log"), "w")
-    return {"setting": setting, "seed": seed, "run_dir": run_dir, "start": time.perf_counter(), "log": log,
-            "proc": subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)}
-
-
-def collect(job):
-    job["proc"].wait()
-    job["log"].close()
-    if job["proc"].returncode != 0:
-        raise SystemExit(f"{job['run_dir']} failed; see {job['run_dir']}/stdout.log")
-    rows = [json.loads(line) for line in open(os.path.join(job["run_dir"], "metrics.jsonl"))]
-    evals = [r for r in rows if "mean_tvd" in r]
-    report = json.load(open(os.path.join(job["run_dir"], "report.json")))
-    return {"setting": job["setting"], "seed": job["seed"], "wall_s": round(time.perf_counter() - job["start"], 1),
+def summarise(setting, seed, run):
+    evals = run["evals"]
+    return {"setting": setting, "seed": seed, "wall_s": run["wall_s"],
             "final": {k: evals[-1][k] for k in ("mean_tvd", "floor_tvd", "pooled_tvd", "pooled_floor_tvd",
                                                  "return", "success", "unreadable", "pooled_per_teleporter")},
-            "plan_bleu4": report["plan_bleu4"],
+            "plan_bleu4": run["report"]["plan_bleu4"],
             "curve": [{k: r[k] for k in ("env_steps", "mean_tvd", "floor_tvd", "pooled_tvd", "return")}
                       for r in evals]}
-
-
-def mean_std(values):
-    values = [v for v in values if v is not None]
-    return (float(np.mean(values)), float(np.std(values))) if values else (float("nan"), float("nan"))
-
-
-def plot(results, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.5))
-    for setting in SETTINGS:
-        runs = [r for r in results if r["setting"] == setting]
-        if not runs:
-            continue
-        x = [p["env_steps"] for p in runs[0]["curve"]]
-        for ax, key in ((left, "mean_tvd"), (right, "return")):
-            stats = [mean_std([r["curve"][i][key] for r in runs]) for i in range(len(x))]
-            m, s = np.array([a for a, _ in stats]), np.array([b for _, b in stats])
-            line, = ax.plot(x, m, label=f"{setting} ({len(runs)} seeds)")
-            ax.fill_between(x, m - s, m + s, color=line.get_color(), alpha=0.2)
-        floor = [mean_std([r["curve"][i]["floor_tvd"] for r in runs])[0] for i in range(len(x))]
-        left.plot(x, floor, "--", color=line.get_color(), alpha=0.7, label=f"{setting}: perfect-model floor")
-    left.set_xlabel("env steps"), left.set_ylabel("mean TVD"), left.set_ylim(0, 1), left.legend(fontsize=7)
-    right.set_xlabel("env steps"), right.set_ylabel("evaluation return"), right.set_ylim(-0.05, 1.05)
-    right.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def main():
@@ -95,29 +42,32 @@ def main():
     if args.jobs < 1:
         parser.error("--jobs must be at least 1")
     os.makedirs(OUT, exist_ok=True)
-    machine = f"{os.cpu_count()} CPU cores, {platform.processor() or platform.machine()}, torch {torch.__version__}"
-    queue = [(setting, seed) for seed in args.seeds for setting in SETTINGS]
-    threads = 1 if args.jobs > 1 else None
-    results, running = [], []
-    while queue or running:
-        while queue and len(running) < args.jobs:
-            running.append(launch(*queue.pop(0), args.extra, threads))
-        job = running.pop(0)
-        results.append(collect(job))
+    runs = [(setting, seed, os.path.join("runs", "benchmark-teleport", f"{setting.replace(' ', '-')}-seed{seed}"))
+            for seed in args.seeds for setting in SETTINGS]
+    seeds = {run_dir: seed for _, seed, run_dir in runs}
+    queue = [(setting, run_dir, ["--env", "teleport", "--seed", str(seed), "--retrain", *args.extra])
+             for setting, seed, run_dir in runs]
+    results = []
+
+    def on_result(setting, run_dir, run):
+        results.append(summarise(setting, seeds[run_dir], run))
         r = results[-1]
         print(f"{r['setting']} seed {r['seed']}: final mean TVD {r['final']['mean_tvd']}, "
               f"return {r['final']['return']:.2f}, {r['wall_s']} s", flush=True)
-        write(results, machine, args)  # after every run, so an interrupted benchmark leaves what it measured
+        write(results, args)  # after every run, so an interrupted benchmark leaves what it measured
+
+    run_all(queue, args.jobs, on_result)
     print(open(os.path.join(OUT, "teleport.md")).read())
 
 
-def write(results, machine, args):
+def write(results, args):
     peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    summary = {"machine": machine, "jobs": args.jobs, "extra_flags": args.extra,
+    summary = {"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra,
                "peak_memory_mb_per_run": round(peak_mb), "results": results}
     json.dump(summary, open(os.path.join(OUT, "teleport.json"), "w"), indent=2)
-    plot(results, os.path.join(OUT, "teleport.png"))
-    lines = [f"# Research questions 2 and 3 on the stochastic teleporter ({machine})", "",
+    plot_settings(results, [("mean_tvd", "mean TVD", (0, 1), "floor_tvd"),
+                            ("return", "evaluation return", (-0.05, 1.05), None)], os.path.join(OUT, "teleport.png"))
+    lines = [f"# Research questions 2 and 3 on the stochastic teleporter ({machine()})", "",
              f"Final evaluation of each run (15 episodes; 30 sampled plans of 15 steps from each start state). "
              f"Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`.", "",
              "| setting | seed | mean TVD | perfect-model floor | pooled TVD (floor) | unreadable | "

@@ -1,0 +1,97 @@
+"""Benchmark of research questions 1 and 3 on Crafter (paper Section 6.3.1, Figure 2, Crafter half).
+
+Trains Somniloquy online with the command a user would run, for both settings of research question 3
+(translation gradients into the world model, the default, and detached) in several worlds:
+    python somniloquy.py --env crafter --world-seed W [--detach-translator]
+(in the run directories that command uses by default, so a finished default run is reused, not retrained, and
+a killed one goes on from its checkpoint), and collects from each run's metrics.jsonl: the plan-translation
+BLEU-4 of plans vs their execution, one constant sentence's BLEU-4 on the same narrations, exact match, the
+BLEU-4 of posterior windows of the evaluation episodes, evaluation return and achievements, and a random
+policy's return and achievements in the same world, against env steps.
+
+Writes benchmark/results/crafter.{json,md,png}. Run from the repository root:
+    python benchmark/crafter.py [--worlds 0 1] [--jobs 2] [-- extra flags for somniloquy.py]
+--jobs 2 runs two trainings at once, one CPU thread each (their wall times then are not the default run's).
+"""
+
+import argparse
+import json
+import os
+import resource
+
+from online_runs import SETTINGS, machine, mean_std, plot_settings, run_all
+
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+FINAL = ("plan_bleu4", "constant_bleu4", "exact_match", "posterior_bleu4", "return", "achievements",
+         "random_return", "random_achievements")
+
+
+def summarise(setting, world, run):
+    evals = run["evals"]
+    return {"setting": setting, "world": world, "wall_s": run["wall_s"], "train_s": run["timing"]["train_s"],
+            "final": {k: evals[-1][k] for k in (*FINAL, "unlocked", "constant", "plans_scored")},
+            "curve": [{k: r[k] for k in ("env_steps", *FINAL)} for r in evals]}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--worlds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--jobs", type=int, default=1, help="trainings at once (each then gets 1 CPU thread)")
+    parser.add_argument("extra", nargs="*", help="flags passed on to somniloquy.py (after --)")
+    args = parser.parse_args()
+    if args.jobs < 1:
+        parser.error("--jobs must be at least 1")
+    os.makedirs(OUT, exist_ok=True)
+    runs = [(setting, world, os.path.join("runs", f"crafter{'-detached' * (setting == 'detached')}-world{world}-seed0"))
+            for world in args.worlds for setting in SETTINGS]
+    worlds = {run_dir: world for _, world, run_dir in runs}
+    queue = [(setting, run_dir, ["--env", "crafter", "--world-seed", str(world), *args.extra])
+             for setting, world, run_dir in runs]
+    results = []
+
+    def on_result(setting, run_dir, run):
+        results.append(summarise(setting, worlds[run_dir], run))
+        f = results[-1]["final"]
+        print(f"{setting} world {worlds[run_dir]}: plan BLEU-4 {f['plan_bleu4']:.2f} (constant "
+              f"{f['constant_bleu4']:.2f}), return {f['return']:.2f} (random {f['random_return']:.2f})", flush=True)
+        write(results, args)  # after every run, so an interrupted benchmark leaves what it measured
+
+    run_all(queue, args.jobs, on_result)
+    print(open(os.path.join(OUT, "crafter.md")).read())
+
+
+def write(results, args):
+    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    json.dump({"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra,
+               "peak_memory_mb_per_run": round(peak_mb), "results": results},
+              open(os.path.join(OUT, "crafter.json"), "w"), indent=2)
+    plot_settings(results, [("plan_bleu4", "plan-translation BLEU-4", (0, 1), "constant_bleu4"),
+                            ("return", "evaluation return", None, "random_return")], os.path.join(OUT, "crafter.png"))
+    lines = [f"# Research questions 1 and 3 on Crafter ({machine()})", "",
+             "Final evaluation of each run: 15 episodes of 16-state plans (the paper's), each translated before "
+             "it is executed open-loop, BLEU-4 against the narration of its execution; the constant sentence is "
+             "the most frequent narration, scored on the same narrations; posterior: consecutive 16-step windows "
+             f"of the evaluation episodes. Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`.",
+             "", "| setting | world | plan BLEU-4 | constant sentence | exact match | posterior BLEU-4 | eval return "
+             "(random) | achievements per episode (random) | unlocked | training time |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        f = r["final"]
+        lines.append(f"| {r['setting']} | {r['world']} | {f['plan_bleu4']:.3f} | {f['constant_bleu4']:.3f} | "
+                     f"{100 * f['exact_match']:.0f}% | {f['posterior_bleu4']:.3f} | {f['return']:.2f} "
+                     f"({f['random_return']:.2f}) | {f['achievements']:.1f} ({f['random_achievements']:.1f}) | "
+                     f"{', '.join(f['unlocked']) or '-'} | {r['train_s'] / 60:.0f} min |")
+    for setting in SETTINGS:
+        runs = [r["final"] for r in results if r["setting"] == setting]
+        if runs:
+            cells = [mean_std([f[k] for f in runs]) for k in FINAL]
+            (b, bs), (c, cs), (e, es), (p, ps), (ret, rs), (a, as_), (rr, _), (ra, _) = cells
+            lines.append(f"| **{setting}, mean ± std** | {len(runs)} worlds | {b:.3f} ± {bs:.3f} | "
+                         f"{c:.3f} ± {cs:.3f} | {100 * e:.0f}% | {p:.3f} ± {ps:.3f} | {ret:.2f} ± {rs:.2f} "
+                         f"({rr:.2f}) | {a:.1f} ± {as_:.1f} ({ra:.1f}) | | |")
+    lines += ["", f"- peak memory of a run: {round(peak_mb)} MB", "", "![curves](crafter.png)"]
+    open(os.path.join(OUT, "crafter.md"), "w").write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
