@@ -1138,12 +1138,11 @@ def evaluate_policy(env, wm, actor, goal_obj, horizon, episodes, seed):
     return successes
 
 @torch.no_grad()
-def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_end=None, episodes=1, frames=0,
-                   sample=False):
+def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_end=None, episodes=1, frames=0):
     """Plan translation vs plan execution (supplementary Algorithm 1, research question 1).
 
-    From the posterior of the current real state, imagine ``horizon`` steps with the greedy actor (``sample``:
-    the policy's sampled actions, as DreamerV3 acts) and translate the plan (what the agent says before acting); execute the same actions open-loop in the real
+    From the posterior of the current real state, imagine ``horizon`` steps with the greedy actor and
+    translate the plan (what the agent says before acting); execute the same actions open-loop in the real
     env and narrate the real states; score sentence BLEU-4; start the next plan from the new real state.
     As in the paper, this repeats "until either the episode actually terminates, or the world model predicts
     the episode terminates": ``plan_lengths(wm, feats)`` says where the model predicts the end (one of the
@@ -1155,13 +1154,12 @@ def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_en
     """
     _, gen = eval_generators(seed, next(wm.parameters()).device)
     plans, records, f = [], [], PosteriorFilter(wm, gen)
-    policy = functools.partial(actor.sample, generator=gen) if sample else actor.greedy
     for episode in range(episodes):
         obs, info = env.reset()
         f.reset(obs)
         ep, done = start_episode(obs, info, rewarded=True), False
         while not done:
-            feats, actions = wm.rssm.imagine(f.h, f.z, horizon, policy, gen)  # (1, L+1, F), (1, L)
+            feats, actions = wm.rssm.imagine(f.h, f.z, horizon, actor.greedy, gen)  # (1, L+1, F), (1, L)
             n = int(plan_lengths(wm, feats)[0])  # latent states of the plan, up to its predicted end
             said = wm.vocab.decode(wm.translator.greedy(feats[:, :n], torch.tensor([n], device=feats.device))[0])
             start, shown = len(ep["is_first"]) - 1, [env.frame()] if len(plans) < frames else None
