@@ -1439,7 +1439,7 @@ class Run:
                 torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda_rng"]])
             for ep in (state["replay"], state["episode"]):  # the episode in progress was cut where it stopped
                 if ep is not None:
-                    self.replay.add_episode(ep)
+                    self.replay.add_episode({k: v.cpu().numpy() if torch.is_tensor(v) else v for k, v in ep.items()})
             for key in ("step", "updates", "returns", "explore_s", "train_s"):
                 setattr(self, key, state[key])
             if spec.online:
@@ -1483,7 +1483,7 @@ class Run:
     def checkpoint(self):
         save_atomic({"settings": {k: getattr(self.cfg, k) for k in self.keys}, "wm": self.wm.state_dict(),
                      "opt": self.opt.state_dict(), "numpy_rng": self.rng.bit_generator.state, "rows": self.log.rows,
-                     "torch_rng": torch.get_rng_state(), "replay": self.replay.flat,
+                     "torch_rng": torch.get_rng_state(), "replay": as_tensors(self.replay.flat),
                      "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
                      "episode": self.episode and finish_episode(self.episode), "step": self.step,
                      "updates": self.updates, "returns": self.returns, "explore_s": self.explore_s,
@@ -1782,6 +1782,11 @@ def save_atomic(obj, path):
     finally:
         if os.path.exists(path + ".tmp"):
             os.remove(path + ".tmp")
+
+def as_tensors(arrays):
+    """numpy arrays as tensors sharing their memory: torch.save writes a tensor's bytes straight into the file, while a
+    pickled array is first copied in memory, several times over (+1.5 GB for a 30,000-step Crafter replay)."""
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
 
 def save_final(ckpt, path):
     """The finished model; the resume state beside it has served its purpose."""

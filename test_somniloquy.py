@@ -324,7 +324,7 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
     assert "reusing the world model" in goal.stdout and "said before acting" in goal.stdout
     assert goal.stdout.strip().splitlines()[-1].startswith("real success ")
     policy_dir = os.path.join(run_dir, "policy-go_to_the_blue_ball-translation")
-    for name in ("policy.pt", "policy_metrics.jsonl", "success.png", "report.json"):
+    for name in ("policy.pt", "policy_metrics.jsonl", "success.png", "report.json", "plans.png"):
         assert os.path.exists(os.path.join(policy_dir, name))
     rows = [json.loads(line) for line in open(os.path.join(policy_dir, "policy_metrics.jsonl"))]
     assert [r["update"] for r in rows] == [1, 2] and all("real_success" in r for r in rows)

@@ -1,4 +1,4 @@
-"""Shared by the online benchmarks (teleport.py, crafter.py): run somniloquy.py as a user would, a few runs at a
+"""Shared by the online benchmarks (teleport.py, crafter_plans.py): run somniloquy.py as a user would, a few runs at a
 time, read back what each run wrote, and draw mean +- std curves per setting of research question 3."""
 
 import json

@@ -10,7 +10,7 @@ BLEU-4 of posterior windows of the evaluation episodes, evaluation return and ac
 policy's return and achievements in the same world, against env steps.
 
 Writes benchmark/results/crafter.{json,md,png}. Run from the repository root:
-    python benchmark/crafter.py [--worlds 0 1] [--jobs 2] [-- extra flags for somniloquy.py]
+    python benchmark/crafter_plans.py [--worlds 0 1] [--jobs 2] [-- extra flags for somniloquy.py]
 --jobs 2 runs two trainings at once, one CPU thread each (their wall times then are not the default run's).
 """
 
