@@ -19,7 +19,7 @@ import json
 import os
 import resource
 
-from online_runs import SETTINGS, machine, mean_std, plot_settings, run_all
+from online_runs import SETTINGS, machine, mean_std, parse_args, plot_settings, run_settings
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 FINAL = ("plan_bleu4", "constant_bleu4", "exact_match", "posterior_bleu4", "return", "achievements",
@@ -36,27 +36,14 @@ def summarise(setting, world, run):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--worlds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--jobs", type=int, default=1, help="trainings at once (each then gets 1 CPU thread)")
-    parser.add_argument("extra", nargs="*", help="flags passed on to somniloquy.py (after --)")
-    args = parser.parse_args()
-    if args.jobs < 1:
-        parser.error("--jobs must be at least 1")
-    os.makedirs(OUT, exist_ok=True)
-    runs = [(setting, world, os.path.join("runs", f"crafter{'-detached' * (setting == 'detached')}-world{world}-seed0"))
+    args = parse_args(parser, OUT)
+    runs = [(setting, world, os.path.join("runs", f"crafter{'-detached' * (setting == 'detached')}-world{world}-seed0"),
+             ["--env", "crafter", "--world-seed", str(world), *args.extra])
             for world in args.worlds for setting in SETTINGS]
-    worlds = {run_dir: world for _, world, run_dir in runs}
-    queue = [(setting, run_dir, ["--env", "crafter", "--world-seed", str(world), *args.extra])
-             for setting, world, run_dir in runs]
-    results = []
-
-    def on_result(setting, run_dir, run):
-        results.append(summarise(setting, worlds[run_dir], run))
-        f = results[-1]["final"]
-        print(f"{setting} world {worlds[run_dir]}: plan BLEU-4 {f['plan_bleu4']:.2f} (constant "
-              f"{f['constant_bleu4']:.2f}), return {f['return']:.2f} (random {f['random_return']:.2f})", flush=True)
-        write(results, args)  # after every run, so an interrupted benchmark leaves what it measured
-
-    run_all(queue, args.jobs, on_result)
+    run_settings(runs, args.jobs, summarise, lambda results: write(results, args),
+                 lambda r: f"{r['setting']} world {r['world']}: plan BLEU-4 {r['final']['plan_bleu4']:.2f} (constant "
+                           f"{r['final']['constant_bleu4']:.2f}), return {r['final']['return']:.2f} (random "
+                           f"{r['final']['random_return']:.2f})")
     print(open(os.path.join(OUT, "crafter.md")).read())
 
 

@@ -46,6 +46,32 @@ def run_all(queue, jobs, on_result):
         on_result(job["setting"], job["run_dir"], finish(job))
 
 
+def parse_args(parser, out):
+    """The flags every online benchmark has (--jobs, the flags for somniloquy.py after --), parsed; ``out`` made."""
+    parser.add_argument("--jobs", type=int, default=1, help="trainings at once (each then gets 1 CPU thread)")
+    parser.add_argument("extra", nargs="*", help="flags passed on to somniloquy.py (after --)")
+    args = parser.parse_args()
+    if args.jobs < 1:
+        parser.error("--jobs must be at least 1")
+    os.makedirs(out, exist_ok=True)
+    return args
+
+
+def run_settings(runs, jobs, summarise, write, describe):
+    """The benchmark loop: runs (setting, key, run_dir, somniloquy.py args), ``jobs`` at a time; as each ends, its
+    summary summarise(setting, key, run) is kept, described in a line and everything so far written (an interrupted
+    benchmark leaves what it measured)."""
+    keys, results = {run_dir: key for _, key, run_dir, _ in runs}, []
+
+    def on_result(setting, run_dir, run):
+        results.append(summarise(setting, keys[run_dir], run))
+        print(describe(results[-1]), flush=True)
+        write(results)
+
+    run_all([(setting, run_dir, args) for setting, _, run_dir, args in runs], jobs, on_result)
+    return results
+
+
 def mean_std(values):
     values = [v for v in values if v is not None]
     return (float(np.mean(values)), float(np.std(values))) if values else (float("nan"), float("nan"))

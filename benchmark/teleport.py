@@ -18,7 +18,7 @@ import json
 import os
 import resource
 
-from online_runs import SETTINGS, machine, mean_std, plot_settings, run_all
+from online_runs import SETTINGS, machine, mean_std, parse_args, plot_settings, run_settings
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
@@ -36,27 +36,13 @@ def summarise(setting, seed, run):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--jobs", type=int, default=1, help="trainings at once (each then gets 1 CPU thread)")
-    parser.add_argument("extra", nargs="*", help="flags passed on to somniloquy.py (after --)")
-    args = parser.parse_args()
-    if args.jobs < 1:
-        parser.error("--jobs must be at least 1")
-    os.makedirs(OUT, exist_ok=True)
-    runs = [(setting, seed, os.path.join("runs", "benchmark-teleport", f"{setting.replace(' ', '-')}-seed{seed}"))
+    args = parse_args(parser, OUT)
+    runs = [(setting, seed, os.path.join("runs", "benchmark-teleport", f"{setting.replace(' ', '-')}-seed{seed}"),
+             ["--env", "teleport", "--seed", str(seed), "--retrain", *args.extra])
             for seed in args.seeds for setting in SETTINGS]
-    seeds = {run_dir: seed for _, seed, run_dir in runs}
-    queue = [(setting, run_dir, ["--env", "teleport", "--seed", str(seed), "--retrain", *args.extra])
-             for setting, seed, run_dir in runs]
-    results = []
-
-    def on_result(setting, run_dir, run):
-        results.append(summarise(setting, seeds[run_dir], run))
-        r = results[-1]
-        print(f"{r['setting']} seed {r['seed']}: final mean TVD {r['final']['mean_tvd']}, "
-              f"return {r['final']['return']:.2f}, {r['wall_s']} s", flush=True)
-        write(results, args)  # after every run, so an interrupted benchmark leaves what it measured
-
-    run_all(queue, args.jobs, on_result)
+    run_settings(runs, args.jobs, summarise, lambda results: write(results, args),
+                 lambda r: f"{r['setting']} seed {r['seed']}: final mean TVD {r['final']['mean_tvd']}, "
+                           f"return {r['final']['return']:.2f}, {r['wall_s']} s")
     print(open(os.path.join(OUT, "teleport.md")).read())
 
 
