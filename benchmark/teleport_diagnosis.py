@@ -181,13 +181,21 @@ def coherence(wm, f, action, outcome_views, plans):
       - independent: the coherent share that S independent groups with the *right marginals* (each group's
         marginal the mixture of the outcomes' modes, equal weights) would give: what factorised sampling
         costs even when every marginal is right.
+    Exact equality in all S groups is rare even at a deterministic step (the control), because groups the
+    posterior itself leaves uncertain carry noise, not the outcome. So the same questions are also asked of the
+    posteriors' typical sets (``typical``): a prior sample is *typical* of an outcome when the outcome's posterior
+    q(z' | h', view) gives it at least the log-probability that 95% of the posterior's own samples reach. A
+    perfect prior (an outcome drawn with its probability, then its posterior) scores >= 0.95 by construction;
+    the share per outcome says calibration, the rest incoherence; ``typical_independent`` is that share for
+    independent groups with the right marginals (each group's marginal the equal mixture of the posteriors).
     Returns those, averaged over the plans' z_0."""
     n, S, K = plans, wm.rssm.S, wm.rssm.K
     z0 = wm.rssm.sample(f.post.expand(n, -1, -1))  # (n, S*K)
     a = torch.nn.functional.one_hot(torch.full((n,), action), wm.actions).float()  # (n, A)
     h = wm.rssm.step(f.h.expand(n, -1), z0, a)  # (n, D)
-    modes = torch.stack([wm.rssm.logits(wm.rssm.posterior_net(torch.cat([h, embed_view(wm, v, n)], -1))).argmax(-1)
-                         for v in outcome_views.values()], 1)  # (n, O, S) O outcomes
+    post = torch.stack([wm.rssm.logits(wm.rssm.posterior_net(torch.cat([h, embed_view(wm, v, n)], -1)))
+                        for v in outcome_views.values()], 1)  # (n, O, S, K) O outcomes' posterior log-probs
+    modes = post.argmax(-1)  # (n, O, S)
     weights, logits = wm.rssm.prior(h)  # (n, C), (n, C, S, K)
     sample = wm.rssm.sample_prior(h).unflatten(-1, (S, K)).argmax(-1)  # (n, S)
     coherent = (sample[:, None] == modes).all(-1)  # (n, O)
@@ -203,7 +211,27 @@ def coherence(wm, f, action, outcome_views, plans):
             "coherent": round(float(coherent.any(-1).float().mean()), 3),
             "coherent_per_outcome": dict(zip(outcome_views, [round(float(c), 3) for c in coherent.float().mean(0)])),
             "joint_mass": dict(zip(outcome_views, [round(float(j), 4) for j in joint.mean(0)])),
-            "independent": round(float(independent.mean()), 3)}
+            "independent": round(float(independent.mean()), 3), **typical(post, sample, outcome_views)}
+
+
+def typical(post, sample, outcome_views, references=256, level=0.05):
+    """Typical-set coherence (see ``coherence``): post (n, O, S, K) each outcome's posterior log-probs, sample (n, S)
+    the prior's samples as class indices."""
+    n, O, S, K = post.shape
+    def log_q(z):  # z (..., n, S) class indices -> (..., n, O): log q_o(z) of every outcome o
+        index = z[..., :, None, :, None].expand(*z.shape[:-1], O, S, 1)  # (..., n, O, S, 1)
+        return post.expand(*z.shape[:-2], n, O, S, K).gather(-1, index).squeeze(-1).sum(-1)
+    own = torch.distributions.Categorical(logits=post).sample((references,))  # (R, n, O, S): each posterior's own
+    own_log_q = torch.stack([log_q(own[:, :, o])[..., o] for o in range(O)], -1)  # (R, n, O)
+    floor = own_log_q.quantile(level, dim=0)  # (n, O): 95% of an outcome's own samples reach this
+    marginal = post.exp().mean(1)  # (n, S, K): the right marginals, every outcome equally likely
+    independent = torch.distributions.Categorical(probs=marginal).sample()  # (n, S)
+    ideal = own[0, torch.arange(n), torch.randint(O, (n,))]  # (n, S): an outcome drawn, then its posterior
+    hit = {name: log_q(z) >= floor for name, z in (("prior", sample), ("independent", independent), ("ideal", ideal))}
+    return {"typical": round(float(hit["prior"].any(-1).float().mean()), 3),
+            "typical_per_outcome": dict(zip(outcome_views, [round(float(c), 3) for c in hit["prior"].float().mean(0)])),
+            "typical_independent": round(float(hit["independent"].any(-1).float().mean()), 3),
+            "typical_ideal": round(float(hit["ideal"].any(-1).float().mean()), 3)}
 
 
 def coherence_diagnosis(env, wm, views, plans):
@@ -252,14 +280,17 @@ def main():
               "the true outcome views (`coherence`); control: an ordinary deterministic step forward from the "
               "start.", "",
               "| run | step | latent groups differing between outcomes | coherent samples | with right "
-              "marginals, independent groups | prior's joint mass on each outcome's mode |",
-              "| --- | --- | --- | --- | --- | --- |"]
+              "marginals, independent groups | prior's joint mass on each outcome's mode | typical of an outcome: "
+              "prior (per outcome) | independent groups | perfect prior |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         for step in ("landing", "control"):
             c = r["coherence"][step]
             mass = ", ".join(f"{k} {v:.3f}" for k, v in c["joint_mass"].items())
             lines.append(f"| {os.path.basename(r['run_dir'])} | {step} | {c['differing_groups']:.1f} of "
-                         f"{c['groups']} | {c['coherent']:.3f} | {c['independent']:.3f} | {mass} |")
+                         f"{c['groups']} | {c['coherent']:.3f} | {c['independent']:.3f} | {mass} | {c['typical']:.3f} ("
+                         + ", ".join(f"{v:.3f}" for v in c["typical_per_outcome"].values())
+                         + f") | {c['typical_independent']:.3f} | {c['typical_ideal']:.3f} |")
     open(os.path.join(OUT, "teleport_diagnosis.md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
 
