@@ -1887,11 +1887,9 @@ def read_checkpoint(path, device):
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(Config)}
 
 def settings_diff(saved, cfg: Config, keys):
-    """The settings a checkpoint differs in; one saved before a setting existed was trained with its default (its
-    environment's, where the setting has one per environment)."""
-    default = {**DEFAULTS, **ENV_DEFAULTS.get(saved.get("env", DEFAULTS["env"]), {})}
-    return [f"--{k.replace('_', '-')} {saved.get(k, default[k])!r} (asked {getattr(cfg, k)!r})" for k in keys
-            if saved.get(k, default[k]) != getattr(cfg, k)]
+    """The settings a checkpoint differs in; one saved before a setting existed was trained with its default."""
+    return [f"--{k.replace('_', '-')} {saved.get(k, DEFAULTS[k])!r} (asked {getattr(cfg, k)!r})" for k in keys
+            if saved.get(k, DEFAULTS[k]) != getattr(cfg, k)]
 
 def load_world_model(path, cfg: Config, spec: EnvSpec, adopt=False, keys=WORLD_MODEL_KEYS):
     """Load a finished model. One trained with other settings (``keys``) is refused, unless ``adopt`` (an

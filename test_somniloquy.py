@@ -1515,8 +1515,3 @@ def test_a_checkpoint_saved_before_a_setting_existed_counts_as_trained_with_its_
     assert S.settings_diff(saved, cfg, S.WORLD_MODEL_KEYS) == []
     asked = S.parse_config(TINY + ["--prior-components", "3"])
     assert S.settings_diff(saved, asked, S.WORLD_MODEL_KEYS) == ["--prior-components 1 (asked 3)"]
-    crafter = S.parse_config(["--env", "crafter"])  # a per-environment setting: its environment's default
-    saved = {k: getattr(crafter, k) for k in S.ONLINE_KEYS if k != "window"}
-    assert S.settings_diff(saved, crafter, S.ONLINE_KEYS) == []
-    assert S.settings_diff(saved, S.parse_config(["--env", "crafter", "--window", "32"]), S.ONLINE_KEYS) == [
-        "--window 16 (asked 32)"]
