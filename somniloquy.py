@@ -75,7 +75,7 @@ def flag(default, help_text, saved=False, **kw):
 
 
 ENV_DEFAULTS = {"babyai": {"horizon": 31, "eval_episodes": 10},  # a flag given always wins
-                "teleport": {"horizon": 15, "eval_episodes": 15},
+                "teleport": {"horizon": 15, "eval_episodes": 15, "prior_components": 4},  # issue 11: coherent landings
                 "crafter": {"horizon": 15, "eval_episodes": 15, "window": 16, "eval_steps": 10_000},
                 "thor": {"horizon": 15, "eval_episodes": 15, "window": 16, "eval_steps": 10_000}}
 PER_ENV = {k for defaults in ENV_DEFAULTS.values() for k in defaults}
@@ -118,7 +118,8 @@ class Config:
     free_bits: float = flag(1.0, "KL free bits (nats, on the KL summed over groups)", True)
     free_bits_dyn: float = flag(None, "free bits of the dynamics term alone; None: those of --free-bits", True)
     prior_components: int = flag(1, "components C of the prior p(z'|h): 1 is DreamerV3's S independent groups; more "
-                                 "draw an outcome component c ~ p(c|h) first, then the groups given h and c", True)
+                                 "draw an outcome component c ~ p(c|h) first, then the groups given h and c (teleport 4, "
+                                 "else 1)", True)
     beta_pred: float = flag(1.0, "weight of the prediction (reconstruction, reward, continue) loss", True)
     beta_dyn: float = flag(0.5, "weight of KL(sg(post) || prior)", True)
     beta_rep: float = flag(0.1, "weight of KL(post || sg(prior))", True)
@@ -1884,6 +1885,8 @@ def read_checkpoint(path, device):
         raise CheckpointMismatch(f"{path} is not a Somniloquy checkpoint ({type(e).__name__})") from None
     return ckpt
 
+# A checkpoint saved before a setting existed was trained as the code then behaved: that is the setting's Config
+# default, so a default changed later goes in ENV_DEFAULTS or PAPER_SCALE, never into the Config field itself.
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(Config)}
 
 def settings_diff(saved, cfg: Config, keys):

@@ -1515,3 +1515,7 @@ def test_a_checkpoint_saved_before_a_setting_existed_counts_as_trained_with_its_
     assert S.settings_diff(saved, cfg, S.WORLD_MODEL_KEYS) == []
     asked = S.parse_config(TINY + ["--prior-components", "3"])
     assert S.settings_diff(saved, asked, S.WORLD_MODEL_KEYS) == ["--prior-components 1 (asked 3)"]
+    teleport = S.parse_config(["--env", "teleport"])  # its default changed after the setting came: older runs had 1
+    saved = {k: getattr(teleport, k) for k in S.ONLINE_KEYS if k != "prior_components"}
+    assert teleport.prior_components == 4
+    assert S.settings_diff(saved, teleport, S.ONLINE_KEYS) == ["--prior-components 1 (asked 4)"]

@@ -18,7 +18,7 @@ def launch(setting, run_dir, args, threads=None):
     cmd = [sys.executable, "somniloquy.py", *args, "--run-dir", run_dir, *SETTINGS[setting]]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)} if threads else None
     os.makedirs(run_dir, exist_ok=True)
-    log = open(os.path.join(run_dir, "stdout.log"), "w")
+    log = open(os.path.join(run_dir, "stdout.log"), "a")  # a reused run's rerun must not erase its training's log
     return {"setting": setting, "run_dir": run_dir, "start": time.perf_counter(), "log": log,
             "proc": subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)}
 

@@ -10,7 +10,7 @@ TVD), each with the TVD a perfect model would leave with as many plans, and the 
 steps.
 
 Writes benchmark/results/teleport.{json,md,png}. Run from the repository root:
-    python benchmark/teleport.py [--seeds 0 1] [--jobs 2] [-- extra flags for somniloquy.py]
+    python benchmark/teleport.py [--seeds 0 1] [--jobs 2] [--reuse] [-- extra flags for somniloquy.py]
 A trial of other settings names itself: --tag NAME puts its runs in runs/benchmark-teleport-NAME/ and its results
 in benchmark/results/teleport-NAME.*, e.g. python benchmark/teleport.py --tag fbdyn0 --seeds 0 -- --free-bits-dyn 0
 --jobs 2 runs two trainings at once, one CPU thread each (their wall times then are not the default run's;
@@ -30,6 +30,7 @@ OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 def summarise(setting, seed, run):
     evals = run["evals"]
     return {"setting": setting, "seed": seed, "wall_s": run["wall_s"],
+            "training_s": round(run["timing"]["explore_s"] + run["timing"]["train_s"]),
             "final": {k: evals[-1][k] for k in ("tvd", "floor", "per_teleporter", "mean_tvd", "floor_tvd", "pooled_tvd",
                                                  "pooled_floor_tvd", "return", "success", "unreadable",
                                                  "pooled_per_teleporter")},
@@ -43,21 +44,23 @@ def main():
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--tag", default="", help="a trial's name: its own run and result files")
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--reuse", action="store_true", help="reuse finished runs of the same settings (somniloquy.py "
+                        "then only redoes their report); peak memory is then not measured")
     args = parse_args(parser, OUT)
     args.name = "teleport" + (f"-{args.tag}" if args.tag else "")
     runs = [(setting, seed, os.path.join("runs", f"benchmark-{args.name}", f"{setting.replace(' ', '-')}-seed{seed}"),
-             ["--env", "teleport", "--seed", str(seed), "--retrain", *args.extra])
+             ["--env", "teleport", "--seed", str(seed), *([] if args.reuse else ["--retrain"]), *args.extra])
             for seed in args.seeds for setting in args.settings]
     run_settings(runs, args.jobs, summarise, lambda results: write(results, args),
                  lambda r: f"{r['setting']} seed {r['seed']}: final TVD {r['final']['tvd']}, "
-                           f"return {r['final']['return']:.2f}, {r['wall_s']} s")
+                           f"return {r['final']['return']:.2f}, trained in {r['training_s']} s")
     print(open(os.path.join(OUT, f"{args.name}.md")).read())
 
 
 def write(results, args):
     peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    summary = {"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra,
-               "peak_memory_mb_per_run": round(peak_mb), "results": results}
+    summary = {"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra, "reused": args.reuse,
+               "peak_memory_mb_per_run": None if args.reuse else round(peak_mb), "results": results}
     json.dump(summary, open(os.path.join(OUT, f"{args.name}.json"), "w"), indent=2)
     plot_settings(results, [("tvd", "TVD (episodes averaged)", (0, 1), "floor"),
                             ("return", "evaluation return", (-0.05, 1.05), None)],
@@ -66,14 +69,14 @@ def write(results, args):
              f"Final evaluation of each run (15 episodes; 30 sampled plans of 15 steps from each start state). "
              f"Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`.", "",
              "| setting | seed | TVD (perfect-model floor) | per start state (floor) | pooled (floor) | unreadable | "
-             "eval return | plan BLEU-4 | wall time |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "eval return | plan BLEU-4 | training time |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     for r in results:
         f = r["final"]
         lines.append(f"| {r['setting']} | {r['seed']} | {fmt(f['tvd'])} ({fmt(f['floor'])}) | {fmt(f['mean_tvd'])} "
                      f"({fmt(f['floor_tvd'])}) | {fmt(f['pooled_tvd'])} ({fmt(f['pooled_floor_tvd'])}) | "
                      f"{f['unreadable']:.3f} | "
-                     f"{f['return']:.2f} | {r['plan_bleu4']:.2f} | {r['wall_s']:.0f} s |")
+                     f"{f['return']:.2f} | {r['plan_bleu4']:.2f} | {r['training_s']} s |")
     for setting in SETTINGS:
         runs = [r["final"] for r in results if r["setting"] == setting]
         if runs:
@@ -81,7 +84,9 @@ def write(results, args):
             (m, ms), (p, ps) = mean_std([f["mean_tvd"] for f in runs]), mean_std([f["pooled_tvd"] for f in runs])
             lines.append(f"| **{setting}, mean ± std** | {len(runs)} seeds | {t:.3f} ± {ts:.3f} | "
                          f"{m:.3f} ± {ms:.3f} | {p:.3f} ± {ps:.3f} | | {ret:.2f} ± {rs:.2f} | | |")
-    lines += ["", f"- peak memory of a run: {round(peak_mb)} MB", "", f"![curves]({args.name}.png)"]
+    memory = "not measured (reused runs)" if args.reuse else f"{round(peak_mb)} MB"
+    lines += ["", "- training time: prefill, updates and evaluations, from each run's checkpoint",
+              f"- peak memory of a run: {memory}", "", f"![curves]({args.name}.png)"]
     open(os.path.join(OUT, f"{args.name}.md"), "w").write("\n".join(lines) + "\n")
 
 

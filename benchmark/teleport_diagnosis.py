@@ -15,9 +15,9 @@ and both readings of the sampled landings. Last, whether the prior's error there
 coherent landings) or incoherence (samples that are no single landing), against an ordinary deterministic step as
 the control (``coherence_diagnosis``).
 
-Writes benchmark/results/teleport_diagnosis.{json,md}. Run from the repository root after
+Writes benchmark/results/teleport_diagnosis[-TAG].{json,md}. Run from the repository root after
 benchmark/teleport.py:
-    python benchmark/teleport_diagnosis.py [RUN_DIR ...] [--plans 600]
+    python benchmark/teleport_diagnosis.py [RUN_DIR ...] [--plans 600] [--tag TAG]
 """
 
 import argparse
@@ -250,14 +250,16 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run_dirs", nargs="*", help="default: every run of benchmark/teleport.py")
     parser.add_argument("--plans", type=int, default=600)
+    parser.add_argument("--tag", default="", help="write teleport_diagnosis-TAG.{json,md} instead")
     args = parser.parse_args()
+    name = "teleport_diagnosis" + (f"-{args.tag}" if args.tag else "")
     run_dirs = args.run_dirs or sorted(glob.glob(os.path.join("runs", "benchmark-teleport", "*")))
     run_dirs = [d for d in run_dirs if os.path.isfile(os.path.join(d, "somniloquy.pt"))]
     if not run_dirs:
         parser.error("no trained run found: run benchmark/teleport.py first, or name run directories")
     results = [diagnose(d, args.plans) for d in run_dirs]
     os.makedirs(OUT, exist_ok=True)
-    json.dump(results, open(os.path.join(OUT, "teleport_diagnosis.json"), "w"), indent=2)
+    json.dump(results, open(os.path.join(OUT, name + ".json"), "w"), indent=2)
     lines = ["# Blue teleporter from the start state: the world model's landing vs the translator's", "",
              f"{args.plans} plans with sampled latents per run; truth 1/3 each (green room, middle corridor, "
              "purple room).", "",
@@ -265,7 +267,7 @@ def main():
              "| TVD | readings agree |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         acc = r["real_use_accuracy"]
-        lines.append(f"| {os.path.basename(r['run_dir'])} | {acc['world_model']:.2f}, {acc['translator']:.2f} | "
+        lines.append(f"| {r['run_dir']} | {acc['world_model']:.2f}, {acc['translator']:.2f} | "
                      f"{r['world_model']} | {r['tvd_world_model']:.3f} | "
                      f"{r['translator']} | {r['tvd_translator']:.3f} | {r['agreement']:.2f} |")
     lines += ["", "One step from a real state below the blue teleporter: the prior's landing sampled "
@@ -274,7 +276,7 @@ def main():
               "| --- | --- | --- | --- | --- | --- |"]
     for r in results:
         o = r["one_step"]
-        lines.append(f"| {os.path.basename(r['run_dir'])} | {o['random_groups']} of {o['groups']} | {o['decoder']} | "
+        lines.append(f"| {r['run_dir']} | {o['random_groups']} of {o['groups']} | {o['decoder']} | "
                      f"{o['tvd_decoder']:.3f} | {o['translator']} | {o['tvd_translator']:.3f} |")
     lines += ["", "Calibration or incoherence: one imagined step, the prior's samples against the posterior modes of "
               "the true outcome views (`coherence`); control: an ordinary deterministic step forward from the "
@@ -287,11 +289,11 @@ def main():
         for step in ("landing", "control"):
             c = r["coherence"][step]
             mass = ", ".join(f"{k} {v:.3f}" for k, v in c["joint_mass"].items())
-            lines.append(f"| {os.path.basename(r['run_dir'])} | {step} | {c['differing_groups']:.1f} of "
+            lines.append(f"| {r['run_dir']} | {step} | {c['differing_groups']:.1f} of "
                          f"{c['groups']} | {c['coherent']:.3f} | {c['independent']:.3f} | {mass} | {c['typical']:.3f} ("
                          + ", ".join(f"{v:.3f}" for v in c["typical_per_outcome"].values())
                          + f") | {c['typical_independent']:.3f} | {c['typical_ideal']:.3f} |")
-    open(os.path.join(OUT, "teleport_diagnosis.md"), "w").write("\n".join(lines) + "\n")
+    open(os.path.join(OUT, name + ".md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

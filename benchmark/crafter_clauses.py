@@ -1,0 +1,160 @@
+"""Which part of a Crafter plan's sentence is wrong, and is it the translator or the latents? (issue 10)
+
+A narration is a movement clause ("i will walk east", "i will stay in place", "i will keep sleeping") and the
+events after its first "and" ("collect wood then come next to a cow"). For a finished run this script replays its
+final evaluation (the same seed: the plans it scored) and, for each plan, also translates the posterior latents of
+the same real window (what the model saw, not what it imagined). It reports, for plans and for posterior windows,
+BLEU-4 and how often each clause is right, and the movement clause's confusions (narration -> translation).
+
+With --retrain-translator N the translator alone is then trained N more updates on the frozen world model's
+posterior windows of fresh episodes of the run's own sampled policy (80% of them; the rest held out), and the same
+report is made again, with the held-out episodes' window BLEU-4: whether more translator training helps.
+
+Writes benchmark/results/crafter_clauses[-TAG].{json,md}. Run from the repository root:
+    python benchmark/crafter_clauses.py runs/crafter-world0-seed0 [--retrain-translator 750 --steps 12000]
+"""
+
+import argparse
+import collections
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import somniloquy as S  # noqa: E402
+from online_runs import machine  # noqa: E402
+
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+def clauses(sentence):
+    """(movement clause, events): a narration split at its first " and "."""
+    movement, _, events = sentence.partition(" and ")
+    return movement, events
+
+
+@torch.no_grad()
+def plans_with_posteriors(env, wm, actor, cfg):
+    """The final evaluation's plans, each with the translation of the posterior latents of its real window."""
+    plans, records = S.evaluate_plans(env, wm, actor, S.ENVS["crafter"].narrate, cfg.horizon, S.plan_lengths_from_continue,
+                                      (cfg.seed, 1, cfg.env_steps), episodes=cfg.eval_episodes)
+    feats = [wm.observe(S.to_torch({k: v[None] for k, v in r.items()}, wm.encoder.keys, cfg.device))[0] for r in records]
+    for p in plans:
+        n = p["steps"] + 1  # (1, n, F): the window's posterior latents
+        window = feats[p["episode"]][:, p["start"]:p["start"] + n]
+        p["posterior"] = wm.vocab.decode(wm.translator.greedy(window, torch.tensor([n], device=cfg.device))[0])
+    return plans
+
+
+def clause_report(plans):
+    report = {"plans": len(plans)}
+    for said in ("plan", "posterior"):
+        pairs = [(clauses(p[said]), clauses(p["narration"])) for p in plans]
+        report[said] = {"bleu4": float(np.mean([S.sentence_bleu4(p[said], p["narration"]) for p in plans])),
+                        "movement_right": float(np.mean([s[0] == n[0] for s, n in pairs])),
+                        "events_right": float(np.mean([s[1] == n[1] for s, n in pairs])),
+                        "movement_confusions": [[*pair, k] for pair, k in collections.Counter(
+                            (n[0], s[0]) for s, n in pairs).most_common(10)]}  # [narrated, translated, count]
+    return report
+
+
+@torch.no_grad()
+def policy_episodes(env, wm, actor, steps, seed):
+    """Whole episodes of the run's sampled policy, at least ``steps`` steps in all."""
+    gen, episodes, total = torch.Generator().manual_seed(seed), [], 0
+    f = S.PosteriorFilter(wm, gen)
+    while total < steps:
+        obs, info = env.reset()
+        f.reset(obs)
+        ep, done = S.start_episode(obs, info, True), False
+        while not done:
+            action = int(actor.sample(f.feat, gen))
+            obs, reward, terminated, truncated, info = env.step(action)
+            S.record_step(ep, obs, action, reward, terminated, info)
+            f.step(obs, action)
+            done, total = terminated or truncated, total + 1
+        episodes.append(S.finish_episode(ep))
+    return episodes
+
+
+def retrain_translator(wm, cfg, episodes, updates, windows=256, lr=3e-4):
+    """The translator alone, ``updates`` Adam steps on random posterior windows (1..M states) of ``episodes``."""
+    narrate, rng = S.ENVS["crafter"].narrate, np.random.default_rng(0)
+    with torch.no_grad():
+        feats = [wm.observe(S.to_torch({k: v[None] for k, v in e.items()}, wm.encoder.keys, cfg.device))[0]
+                 for e in episodes]  # (1, T, F) each
+    lengths = np.array([len(e["is_first"]) for e in episodes])
+    opt = torch.optim.Adam(wm.translator.parameters(), lr=lr)
+    wm.translator.train()
+    for _ in range(updates):
+        w = S.sample_windows(lengths, windows, cfg.window, rng)  # (W, 3)
+        batch = torch.cat([S.gather_windows(feats[e], np.array([[0, s, n]]), cfg.window)[0] for e, s, n in w])
+        ids = [wm.vocab.encode(narrate(episodes[e]["narrator_state"][s:s + n]))[:cfg.max_tokens] for e, s, n in w]
+        tokens = torch.full((len(ids), max(map(len, ids))), S.narrators.PAD, dtype=torch.long)  # (W, N)
+        for i, seq in enumerate(ids):
+            tokens[i, :len(seq)] = torch.tensor(seq)
+        loss = wm.translator.loss(batch, torch.as_tensor(w[:, 2], device=cfg.device), tokens.to(cfg.device))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    wm.translator.eval()
+    return loss.item()
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir")
+    parser.add_argument("--retrain-translator", type=int, default=0, metavar="N")
+    parser.add_argument("--steps", type=int, default=12_000, help="policy steps to retrain the translator on")
+    parser.add_argument("--tag", default="")
+    args = parser.parse_args()
+    path = os.path.join(args.run_dir, "somniloquy.pt")
+    if not os.path.isfile(path):
+        parser.error(f"no finished Crafter run in {args.run_dir}")
+    t0 = time.time()
+    wm, ckpt, cfg = S.load_world_model(path, S.parse_config(["--env", "crafter"]), S.ENVS["crafter"], adopt=True,
+                                       keys=S.ONLINE_KEYS)
+    wm.eval()
+    actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden).to(cfg.device)
+    actor.load_state_dict(ckpt["actor"])
+    env = S.ENVS["crafter"].make(cfg)
+    result = {"machine": machine(), "run_dir": args.run_dir, "run's translator": clause_report(
+        plans_with_posteriors(env, wm, actor, cfg))}
+    if args.retrain_translator:
+        episodes = policy_episodes(env, wm, actor, args.steps, cfg.seed)
+        held, train = episodes[:len(episodes) // 5], episodes[len(episodes) // 5:]
+        before = S.posterior_window_scores(wm, held, S.ENVS["crafter"].narrate, cfg.horizon + 1)[0]
+        loss = retrain_translator(wm, cfg, train, args.retrain_translator)
+        after = S.posterior_window_scores(wm, held, S.ENVS["crafter"].narrate, cfg.horizon + 1)[0]
+        result["retrained translator"] = {
+            "updates": args.retrain_translator, "episodes": len(train), "held_out_episodes": len(held),
+            "held_out_posterior_bleu4_before": before, "held_out_posterior_bleu4_after": after, "last_loss": loss,
+            **clause_report(plans_with_posteriors(env, wm, actor, cfg))}
+    result["wall_s"] = round(time.time() - t0)
+    name = "crafter_clauses" + (f"-{args.tag}" if args.tag else "")
+    json.dump(result, open(os.path.join(OUT, name + ".json"), "w"), indent=1)
+    lines = [f"# Crafter plans clause by clause: {args.run_dir}", "", f"{result['machine']}; {result['wall_s']} s", "",
+             "| translator | translated | BLEU-4 | movement clause right | events right | top movement confusions "
+             "(narration -> said: count) |", "| --- | --- | --- | --- | --- | --- |"]
+    for who in ("run's translator", "retrained translator"):
+        for said in ("plan", "posterior"):
+            if who in result:
+                r = result[who][said]
+                wrong = "; ".join(f"{n} -> {s}: {k}" for n, s, k in r["movement_confusions"] if n != s)
+                lines.append(f"| {who} | {said} | {r['bleu4']:.2f} | {r['movement_right']:.0%} | "
+                             f"{r['events_right']:.0%} | {wrong} |")
+    if "retrained translator" in result:
+        r = result["retrained translator"]
+        lines += ["", f"Retrained {r['updates']} updates on {r['episodes']} policy episodes: held-out episodes' "
+                      f"posterior-window BLEU-4 {r['held_out_posterior_bleu4_before']:.2f} -> "
+                      f"{r['held_out_posterior_bleu4_after']:.2f}."]
+    open(os.path.join(OUT, name + ".md"), "w").write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
