@@ -116,6 +116,7 @@ def main():
     if not os.path.isfile(path):
         parser.error(f"no finished Crafter run in {args.run_dir}")
     t0 = time.time()
+    torch.manual_seed(0)  # posterior samples and dropout draw from torch's global generator
     wm, ckpt, cfg = S.load_world_model(path, S.parse_config(["--env", "crafter"]), S.ENVS["crafter"], adopt=True,
                                        keys=S.ONLINE_KEYS)
     wm.eval()
