@@ -85,19 +85,20 @@ def retrain_translator(wm, cfg, episodes, updates, windows=256, lr=3e-4):
     """The translator alone, ``updates`` Adam steps on random posterior windows (1..M states) of ``episodes``."""
     narrate, rng = S.ENVS["crafter"].narrate, np.random.default_rng(0)
     with torch.no_grad():
-        feats = [wm.observe(S.to_torch({k: v[None] for k, v in e.items()}, wm.encoder.keys, cfg.device))[0]
-                 for e in episodes]  # (1, T, F) each
+        feats = torch.nn.utils.rnn.pad_sequence([wm.observe(S.to_torch(
+            {k: v[None] for k, v in e.items()}, wm.encoder.keys, cfg.device))[0][0] for e in episodes], batch_first=True)
+    # (E, T_max, F): rows past an episode's end are zeros, which no window reads (each window lies inside its episode)
     lengths = np.array([len(e["is_first"]) for e in episodes])
     opt = torch.optim.Adam(wm.translator.parameters(), lr=lr)
     wm.translator.train()
     for _ in range(updates):
         w = S.sample_windows(lengths, windows, cfg.window, rng)  # (W, 3)
-        batch = torch.cat([S.gather_windows(feats[e], np.array([[0, s, n]]), cfg.window)[0] for e, s, n in w])
+        batch, window_lengths = S.gather_windows(feats, w, cfg.window)  # (W, M, F), (W,)
         ids = [wm.vocab.encode(narrate(episodes[e]["narrator_state"][s:s + n]))[:cfg.max_tokens] for e, s, n in w]
         tokens = torch.full((len(ids), max(map(len, ids))), S.narrators.PAD, dtype=torch.long)  # (W, N)
         for i, seq in enumerate(ids):
             tokens[i, :len(seq)] = torch.tensor(seq)
-        loss = wm.translator.loss(batch, torch.as_tensor(w[:, 2], device=cfg.device), tokens.to(cfg.device))
+        loss = wm.translator.loss(batch, window_lengths, tokens.to(cfg.device))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
