@@ -128,7 +128,8 @@ def main():
         plans_with_posteriors(env, wm, actor, cfg))}
     if args.retrain_translator:
         episodes = policy_episodes(env, wm, actor, args.steps, cfg.seed)
-        held, train = episodes[:len(episodes) // 5], episodes[len(episodes) // 5:]
+        cut = max(1, len(episodes) // 5)  # at least one held-out episode, however few --steps gave
+        held, train = episodes[:cut], episodes[cut:]
         before = S.posterior_window_scores(wm, held, S.ENVS["crafter"].narrate, cfg.horizon + 1)[0]
         loss = retrain_translator(wm, cfg, train, args.retrain_translator)
         after = S.posterior_window_scores(wm, held, S.ENVS["crafter"].narrate, cfg.horizon + 1)[0]
