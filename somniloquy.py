@@ -99,6 +99,10 @@ class Config:
                                 "downloads, where the network allows")
     seed: int = flag(0, "seed of everything random in training: env, exploration, replay, networks", True)
     device: str = flag("cpu", "torch device, e.g. cpu or cuda")
+    precision: str = flag("auto", "bf16: DreamerV3's mixed precision (matrix products and convolutions in bfloat16; "
+                          "parameters, h, distributions and losses in float32); fp32: all float32; auto: bf16 where "
+                          "the hardware computes it natively (a CPU with AMX, a GPU with bfloat16), else fp32",
+                          choices=["auto", "bf16", "fp32"])
     scale: str = flag("laptop", "model sizes: laptop (the defaults, sized for 2 CPU cores) or paper (DreamerV3's L "
                       "size, train ratio 512, 1M env steps; for --device cuda)", choices=["laptop", "paper"])
     run_dir: str = flag("", "checkpoints and metrics (default runs/babyai-layout<L>, runs/teleport[-detached]-seed<S>, "
@@ -242,6 +246,16 @@ def lambda_return(reward, cont, value, lam=0.95, gamma=0.997):
         out.append(ret)
     return torch.stack(out[::-1], -1)  # (..., L)
 
+def mixed_precision(cfg):
+    """The context the networks' forward passes run in. DreamerV3 computes in bfloat16 and keeps its parameters
+    and distributions in float32; here torch.autocast runs the matrix products and convolutions in bfloat16, and
+    every network output that parameterises a distribution is cast back (the ``.float()`` calls), so softmaxes,
+    samples, KLs and losses are float32. The recurrent state h stays float32 (bfloat16 * float32 is float32)."""
+    device = torch.device(cfg.device).type
+    native = (torch.cuda.is_bf16_supported() if device == "cuda" else torch.cpu._is_amx_tile_supported())
+    on = cfg.precision == "bf16" or (cfg.precision == "auto" and native)
+    return torch.autocast(device, dtype=torch.bfloat16, enabled=on)
+
 def sinusoidal_positions(length, dim):
     pos = torch.arange(length).unsqueeze(1)  # (length, 1)
     freq = torch.exp(torch.arange(0, dim, 2) * (-math.log(10000.0) / dim))  # (dim/2,)
@@ -298,7 +312,7 @@ class GridDecoder(nn.Module):
 
     def nll(self, feat, obs):
         """Negative log-likelihood of the observation, summed over cells and channels: (B, T)."""
-        out = self.net(feat)  # (B, T, cells*20 + 4)
+        out = self.net(feat).float()  # (B, T, cells*20 + 4)
         cell_logits, dir_logits = out[..., :-N_DIRECTIONS], out[..., -N_DIRECTIONS:]
         cell_logits = cell_logits.unflatten(-1, (self.cells, sum(GRID_CHANNELS)))  # (B, T, 49, 20)
         image = obs["image"].long().flatten(-3, -2)  # (B, T, 49, 3)
@@ -352,7 +366,7 @@ class ConvDecoder(nn.Module):
 
     def mean(self, feat):
         x = self.inp(feat.flatten(0, -2)).unflatten(-1, (-1, 4, 4))  # (n, 8*depth, 4, 4)
-        return (self.net(x) + 0.5).permute(0, 2, 3, 1).unflatten(0, feat.shape[:-1])  # (..., 64, 64, 3) in ~[0, 1]
+        return (self.net(x).float() + 0.5).permute(0, 2, 3, 1).unflatten(0, feat.shape[:-1])  # (..., 64, 64, 3) in ~[0, 1]
 
     def nll(self, feat, obs):
         return (self.mean(feat) - obs["image"].float() / 255.0).square().sum((-3, -2, -1))  # (B, T)
@@ -396,7 +410,7 @@ class RSSM(nn.Module):
 
     def logits(self, raw):
         """1% uniform mix into the probabilities, before sampling and before the KL (DreamerV3)."""
-        probs = raw.unflatten(-1, (self.S, self.K)).softmax(-1)  # (..., S, K)
+        probs = raw.float().unflatten(-1, (self.S, self.K)).softmax(-1)  # (..., S, K)
         return torch.log((1 - self.unimix) * probs + self.unimix / self.K)  # (..., S, K)
 
     @staticmethod
@@ -419,7 +433,7 @@ class RSSM(nn.Module):
         raw = self.prior_net(h)
         if self.C == 1:
             return torch.zeros(*h.shape[:-1], 1, device=h.device), self.logits(raw)[..., None, :, :]
-        mix = (1 - self.unimix) * raw[..., :self.C].softmax(-1) + self.unimix / self.C  # (..., C), unimix as z's
+        mix = (1 - self.unimix) * raw[..., :self.C].float().softmax(-1) + self.unimix / self.C  # (..., C), unimix as z's
         return torch.log(mix), self.logits(raw[..., self.C:].unflatten(-1, (self.C, self.S * self.K)))
 
     def sample_prior(self, h, generator=None):
@@ -497,7 +511,7 @@ class TwoHotHead(nn.Module):
         nn.init.zeros_(self.net[-1].weight), nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, feat):
-        return self.net(feat)  # (..., 255) logits
+        return self.net(feat).float()  # (..., 255) logits
 
     def loss(self, feat, target):
         return -(two_hot(target, TWO_HOT_BINS.to(feat.device)) * self(feat).log_softmax(-1)).sum(-1)  # (...)
@@ -530,7 +544,7 @@ class WorldModel(nn.Module):
         return self.rssm.feat(h, z), h, post
 
     def continues(self, feat):
-        return torch.sigmoid(self.cont(feat)).squeeze(-1)  # (...) the predicted P(not terminal)
+        return torch.sigmoid(self.cont(feat).float()).squeeze(-1)  # (...) the predicted P(not terminal)
 
 class PosteriorFilter:
     """The posterior state (h_t, z_t) of a real episode, updated one observation at a time (Alg. 1 lines 4-5)."""
@@ -666,7 +680,7 @@ class Translator(nn.Module):
         x = self.drop(self.embed_token(tokens_in) + self.token_pos[:tokens_in.shape[1]])  # (W, N, d)
         for layer, kv in zip(self.decoder, self.memory_kv(memory)):
             x = layer(x, causal=True, memory_kv=kv, memory_mask=mask)
-        return self.head(self.dec_norm(x))  # (W, N, V)
+        return self.head(self.dec_norm(x)).float()  # (W, N, V)
 
     def loss(self, feats, lengths, tokens, buckets=4):
         """Cross-entropy summed over the tokens of a sentence, averaged over sentences (line 19).
@@ -710,7 +724,7 @@ class Translator(nn.Module):
             x = self.embed_token(tokens) + self.token_pos[n]  # (r, P, d)
             for layer, kv, cache in zip(self.decoder, memory_kv, caches):
                 x = layer.decode_step(x, cache, n, kv, mask)
-            tokens = self.head(self.dec_norm(x)).argmax(-1).masked_fill(done, self.pad)  # (r, P)
+            tokens = self.head(self.dec_norm(x)).float().argmax(-1).masked_fill(done, self.pad)  # (r, P)
             out[rows, :, n] = tokens
             done = done | (tokens == self.eos)
             if goal is not None and n + 1 >= len(goal):
@@ -893,7 +907,8 @@ def train_step(wm, opt, replay, narrate, cfg: Config, rng):
     tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
                                              cfg.max_tokens), device=cfg.device)  # line 15
     batch = to_torch(chunk, wm.encoder.keys, cfg.device)
-    loss, metrics, feat = world_model_loss(wm, batch, windows, tokens)  # lines 11-19
+    with mixed_precision(cfg):  # the forward pass only: backward runs each operation in its forward's type
+        loss, metrics, feat = world_model_loss(wm, batch, windows, tokens)  # lines 11-19
     opt.zero_grad(set_to_none=True)
     loss.backward()
     metrics["grad_norm"] = nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
@@ -911,7 +926,7 @@ class Actor(nn.Module):
         self.net, self.actions, self.unimix = mlp(feat, hidden, actions, layers=2), actions, unimix
 
     def log_probs(self, feat):
-        probs = self.net(feat).softmax(-1)  # (..., A)
+        probs = self.net(feat).float().softmax(-1)  # (..., A)
         return torch.log((1 - self.unimix) * probs + self.unimix / self.actions)  # (..., A)
 
     def sample(self, feat, generator=None):
@@ -960,16 +975,18 @@ class ActorCritic(nn.Module):
             weight     1    g    0    0
         """
         cfg = self.cfg
-        value_logits = self.critic(feats)  # (B, L+1, 255): one critic pass serves the returns and its loss
+        with mixed_precision(cfg):  # the three networks' forward passes; their outputs are float32
+            value_logits = self.critic(feats)  # (B, L+1, 255): one critic pass serves the returns and its loss
+            logp = self.actor.log_probs(feats[:, :-1])  # (B, L, A)
+            with torch.no_grad():
+                slow = self.slow_critic.predict(feats)  # (B, L+1)
         with torch.no_grad():
             value = two_hot_decode(value_logits)  # (B, L+1)
-            slow = self.slow_critic.predict(feats)  # (B, L+1)
             ret = lambda_return(reward, cont, value, cfg.lam, cfg.gamma)  # (B, L)
             weight = torch.cumprod(cfg.gamma * cont, 1) / cfg.gamma  # (B, L+1); cont_0 = 1
             weight = weight[:, :-1]  # (B, L)
             scale = self.scale.update(ret)
             adv = (ret - value[:, :-1]) / scale  # (B, L)
-        logp = self.actor.log_probs(feats[:, :-1])  # (B, L, A)
         logp_a = logp.gather(-1, actions.unsqueeze(-1)).squeeze(-1)  # (B, L)
         entropy = -(logp.exp() * logp).sum(-1)  # (B, L)
         actor_loss = -(weight * (logp_a * adv + cfg.entropy * entropy)).mean()
@@ -1003,8 +1020,8 @@ def actor_critic_from_replay(wm, ac, feat, is_terminal, horizon):
     feat (B, T, F) posterior feats of the batch (detached), is_terminal (B, T).
     """
     h, z = wm.rssm.split(feat.flatten(0, 1))  # (B*T, D), (B*T, S*K): B*T start states
-    feats, actions = wm.rssm.imagine(h, z, horizon, ac.actor.sample)  # (B*T, L+1, F), (B*T, L)
-    with torch.no_grad():
+    with torch.no_grad(), mixed_precision(wm.cfg):
+        feats, actions = wm.rssm.imagine(h, z, horizon, ac.actor.sample)  # (B*T, L+1, F), (B*T, L)
         reward = wm.reward.predict(feats)  # (B*T, L+1)
         cont = wm.continues(feats)  # (B*T, L+1)
         cont[:, 0] = 1.0 - is_terminal.flatten().float()  # a real terminal start leads nowhere
@@ -1040,13 +1057,23 @@ def first_hit_reward(hit):
     before = F.pad(reached[:, :-1], (1, 0))  # reached at an earlier step
     return (reached & ~before).float(), (~reached).float()
 
-def translation_reward(wm, feats, goal_ids):
-    """All B x L prefixes s_hat_{0:t+1}, t = 1..L, translated in one batched greedy call (Alg. 2 lines 5-13)."""
+def translation_reward(wm, feats, goal_ids, block=8):
+    """The B x L prefixes s_hat_{0:t+1}, t = 1..L, translated by batched greedy calls (Alg. 2 lines 5-13), ``block``
+    consecutive prefix lengths of every plan per call. As the paper's loop over t breaks at the first prefix that
+    entails the goal, a plan leaves the batch once one has: when the policy reaches its goal early, the longer
+    prefixes of its plans are never decoded."""
     B, L1, _ = feats.shape
-    lengths = torch.arange(2, L1 + 1, device=feats.device).expand(B, L1 - 1)  # (B, L): prefix lengths 2..L+1
-    ids = wm.translator.greedy(feats, lengths, goal=goal_ids)  # (B, L, n)
-    hit = entails(ids.flatten(0, 1), goal_ids).view(B, L1 - 1)  # (B, L)
-    hit = F.pad(hit, (1, 0))  # (B, L+1): s_hat_0 alone is the start state, never rewarded
+    hit = torch.zeros(B, L1, dtype=torch.bool, device=feats.device)  # (B, L+1): s_hat_0 alone is never rewarded
+    rows = torch.arange(B, device=feats.device)  # plans that have not entailed the goal yet
+    for first in range(2, L1 + 1, block):  # prefix lengths first .. last of s_hat_0 .. s_hat_{last-1}
+        last = min(first + block - 1, L1)
+        lengths = torch.arange(first, last + 1, device=feats.device).expand(len(rows), -1)  # (r, k)
+        ids = wm.translator.greedy(feats[rows, :last], lengths, goal=goal_ids)  # (r, k, n)
+        said = entails(ids.flatten(0, 1), goal_ids).view(len(rows), -1)  # (r, k)
+        hit[rows, first - 1:last] = said
+        rows = rows[~said.any(1)]
+        if len(rows) == 0:
+            break
     return first_hit_reward(hit)
 
 def naive_reward(wm, feats, goal_ids):
@@ -1674,8 +1701,9 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
     bar = tqdm(range(1, cfg.policy_updates + 1), desc=f"policy ({cfg.reward})", unit="upd", dynamic_ncols=True)
     for update in bar:
         h, z = start_state(wm, obs0, cfg.imag_batch)  # (B, D), (B, S*K)
-        feats, actions = wm.rssm.imagine(h, z, cfg.horizon, ac.actor.sample)  # (B, L+1, F), (B, L)   line 3
-        reward, cont = reward_fn(wm, feats, goal_ids)  # (B, L+1) each                                 lines 4-13
+        with mixed_precision(cfg):
+            feats, actions = wm.rssm.imagine(h, z, cfg.horizon, ac.actor.sample)  # (B, L+1, F), (B, L)  line 3
+            reward, cont = reward_fn(wm, feats, goal_ids)  # (B, L+1) each                                lines 4-13
         row = {"update": update, "modelled_success": float((reward > 0.5).any(1).float().mean()),  # Figure 4
                **ac.update(feats, actions, reward, cont)}  # line 14
         if update % cfg.eval_every == 0 or update == cfg.policy_updates:

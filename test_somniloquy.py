@@ -337,6 +337,36 @@ def test_detached_translator_sends_no_gradient_into_the_rssm():
         assert (grad is None or grad.abs().sum() == 0) == detach
 
 
+def test_mixed_precision_computes_products_in_bfloat16_and_distributions_in_float32():
+    env = envs.make_env("babyai")
+    rng = np.random.default_rng(0)
+    replay = S.Replay()
+    for ep in S.explore(env, 100, rng, rewarded=False):
+        replay.add_episode(ep)
+    wm, cfg = tiny_world_model("babyai", "--precision", "bf16")
+    wm.eval()  # no dropout: both passes below see the same network
+    chunk = replay.sample(2, 16, rng)
+    windows = S.cut_windows(chunk["is_first"], cfg.window, rng)
+    tokens = torch.as_tensor(S.narrate_windows(narrate_babyai, wm.vocab, chunk["narrator_state"], windows,
+                                               cfg.max_tokens))
+    batch = S.to_torch(chunk, wm.encoder.keys, "cpu")
+    torch.manual_seed(0)
+    _, full, _ = S.world_model_loss(wm, batch, windows, tokens)
+    ac = S.ActorCritic(wm.feat_size, wm.actions, cfg)
+    torch.manual_seed(0)
+    with S.mixed_precision(cfg):
+        _, mixed, _ = S.world_model_loss(wm, batch, windows, tokens)
+        feat, h, post = wm.observe(batch)
+        weights, prior = wm.rssm.prior(h)
+        assert wm.rssm.gru.linear(torch.zeros(1, wm.rssm.gru.linear.in_features)).dtype == torch.bfloat16
+        outputs = [feat, h, post, weights, prior, wm.decoder.nll(feat, batch["obs"]), wm.reward(feat),
+                   wm.continues(feat), ac.actor.log_probs(feat), ac.critic(feat),
+                   wm.translator(feat[:, :5], torch.tensor([5, 3]), tokens[:2, :4])]
+    assert all(x.dtype == torch.float32 for x in outputs)
+    for key, value in full.items():  # the same losses, to bfloat16's precision
+        assert mixed[key].dtype == torch.float32 and mixed[key].item() == pytest.approx(value.item(), rel=0.05), key
+
+
 # --- command line ----------------------------------------------------------------------------------------
 
 def run_cli(*args, cwd):
@@ -419,7 +449,8 @@ def test_first_hit_reward_and_continues():
 
 
 class StubTranslator:
-    """Says the goal phrase for a prefix of row b once it holds at least reach[b] latents."""
+    """Says the goal phrase for a prefix of plan b once it holds at least reach[b] latents; a plan's latents all
+    hold its index b (stub_feats), so a plan is known wherever it sits in a batch."""
 
     def __init__(self, reach):
         self.reach, self.calls = reach, []
@@ -432,7 +463,7 @@ class StubTranslator:
         out = torch.full((*grid.shape, len(yes)), PAD)
         for r in range(grid.shape[0]):
             for p in range(grid.shape[1]):
-                seq = yes if grid[r, p] >= self.reach[r] else no
+                seq = yes if grid[r, p] >= self.reach[int(feats[r, 0, 0])] else no
                 out[r, p, :len(seq)] = torch.tensor(seq)
         return out.squeeze(1) if lengths.dim() == 1 else out
 
@@ -441,17 +472,26 @@ def stub_model(reach):
     return types.SimpleNamespace(translator=StubTranslator(reach))
 
 
+def stub_feats(plans, length):
+    return torch.arange(plans, dtype=torch.float32)[:, None, None].expand(plans, length, 4)  # (B, L+1, 4)
+
+
 def test_translation_reward_on_a_stub_translator():
     wm = stub_model(reach=[3, 99, 1])  # row 0: prefix s_0..s_2 (3 latents) first says the goal
-    reward, cont = S.translation_reward(wm, torch.zeros(3, 5, 4), GOAL_IDS)  # B=3, L=4
+    reward, cont = S.translation_reward(wm, stub_feats(3, 5), GOAL_IDS)  # B=3, L=4
     assert wm.translator.calls == [(3, 4)]  # every prefix s_{0:t+1}, t = 1..L, in one call
     assert reward.tolist() == [[0, 0, 1, 0, 0], [0, 0, 0, 0, 0], [0, 1, 0, 0, 0]]
     assert cont.tolist() == [[1, 1, 0, 0, 0], [1, 1, 1, 1, 1], [1, 0, 0, 0, 0]]
+    wm = stub_model(reach=[3, 99, 1, 5])  # in blocks of 2 prefix lengths: (2, 3), then (4, 5) for rows 1 and 3 only
+    blocked = S.translation_reward(wm, stub_feats(4, 5), GOAL_IDS, block=2)
+    assert wm.translator.calls == [(4, 2), (2, 2)]  # rows 0 and 2 said the goal in the first block: no second
+    assert blocked[0].tolist() == reward.tolist() + [[0, 0, 0, 0, 1]]
+    assert blocked[1].tolist() == cont.tolist() + [[1, 1, 1, 1, 0]]
 
 
 def test_naive_reward_on_a_stub_translator():
     wm = stub_model(reach=[3, 99, 5])
-    reward, cont = S.naive_reward(wm, torch.zeros(3, 5, 4), GOAL_IDS)
+    reward, cont = S.naive_reward(wm, stub_feats(3, 5), GOAL_IDS)
     assert wm.translator.calls == [(3,)]
     assert reward.tolist() == [[0, 0, 0, 0, 1], [0, 0, 0, 0, 0], [0, 0, 0, 0, 1]]
     assert (cont == 1).all()
@@ -516,6 +556,9 @@ def test_reward_decoding_with_a_goal_gives_the_same_first_hits():
     for a, b in zip(first(hits_full), first(hits_short)):
         assert torch.equal(a, b)
     assert short.shape[-1] <= full.shape[-1]
+    hits = S.translation_reward(wm, feats, vocab_goal, block=2)  # plans leave the batch at their first hit
+    for a, b in zip(first(hits_full), hits):
+        assert torch.equal(a, b)
 
 
 # --- stochastic teleporter environment and narrator --------------------------------------------------------
@@ -681,7 +724,7 @@ def test_predicted_plan_ends_from_the_continue_head_and_from_the_goal():
     feats[0, 3, 0] = 0.0  # plan 0: s_3 is terminal
     assert S.plan_lengths_from_continue(wm, feats).tolist() == [4, 5]  # s_0..s_3, and the whole plan
     stub = stub_model(reach=[3, 99])
-    assert S.plan_lengths_from_goal(stub, torch.zeros(2, 5, 4), GOAL_IDS).tolist() == [3, 5]
+    assert S.plan_lengths_from_goal(stub, stub_feats(2, 5), GOAL_IDS).tolist() == [3, 5]
 
 
 TINY_TELEPORT = ["--env", "teleport", "--env-steps", "600", "--prefill", "200", "--train-every", "8",
