@@ -99,9 +99,9 @@ class Config:
                                 "downloads, where the network allows")
     seed: int = flag(0, "seed of everything random in training: env, exploration, replay, networks", True)
     device: str = flag("cpu", "torch device, e.g. cpu or cuda")
-    precision: str = flag("auto", "bf16: DreamerV3's mixed precision (matrix products and convolutions in bfloat16; "
-                          "parameters, h, distributions and losses in float32); fp32: all float32; auto: bf16 where "
-                          "the hardware computes it natively (a CPU with AMX, a GPU with bfloat16), else fp32",
+    precision: str = flag("auto", "imagination, language reward and actor-critic in bf16 (DreamerV3's mixed precision: "
+                          "matrix products in bfloat16; parameters, h, distributions and losses in float32) or fp32; "
+                          "auto: bf16 where the hardware computes it natively (a CPU with AMX, a GPU with bfloat16)",
                           choices=["auto", "bf16", "fp32"])
     scale: str = flag("laptop", "model sizes: laptop (the defaults, sized for 2 CPU cores) or paper (DreamerV3's L "
                       "size, train ratio 512, 1M env steps; for --device cuda)", choices=["laptop", "paper"])
@@ -247,10 +247,12 @@ def lambda_return(reward, cont, value, lam=0.95, gamma=0.997):
     return torch.stack(out[::-1], -1)  # (..., L)
 
 def mixed_precision(cfg):
-    """The context the networks' forward passes run in. DreamerV3 computes in bfloat16 and keeps its parameters
-    and distributions in float32; here torch.autocast runs the matrix products and convolutions in bfloat16, and
-    every network output that parameterises a distribution is cast back (the ``.float()`` calls), so softmaxes,
-    samples, KLs and losses are float32. The recurrent state h stays float32 (bfloat16 * float32 is float32)."""
+    """The context that imagination, the language reward and the actor-critic's forward passes run in. DreamerV3
+    computes in bfloat16 and keeps its parameters and distributions in float32; here torch.autocast runs the matrix
+    products in bfloat16, and every network output that parameterises a distribution is cast back (the ``.float()``
+    calls), so softmaxes, samples, KLs and losses are float32; h stays float32 (bfloat16 * float32 is float32).
+    The world-model update stays float32: its scan multiplies 16 rows at a time, and on 2 CPU cores the casts
+    cost more than the bfloat16 products save (benchmark/results/speedup.md); imagination multiplies thousands."""
     device = torch.device(cfg.device).type
     native = (torch.cuda.is_bf16_supported() if device == "cuda" else torch.cpu._is_amx_tile_supported())
     on = cfg.precision == "bf16" or (cfg.precision == "auto" and native)
@@ -415,11 +417,14 @@ class RSSM(nn.Module):
 
     @staticmethod
     def sample(logits, generator=None):
-        """Straight-through one-hot sample (Gumbel-max), flattened: (..., S, K) -> (..., S*K)."""
-        probs = logits.softmax(-1)
-        u = torch.rand(probs.shape, generator=generator, device=probs.device, dtype=probs.dtype)
+        """Straight-through one-hot sample (Gumbel-max), flattened: (..., S, K) -> (..., S*K). Without gradients
+        (imagination) the straight-through terms are skipped: they add zero."""
+        u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
         gumbel = -torch.log(-torch.log(u.clamp(1e-20, 1.0)))
-        onehot = F.one_hot((logits + gumbel).argmax(-1), logits.shape[-1]).to(probs.dtype)
+        onehot = torch.zeros_like(logits).scatter_(-1, (logits + gumbel).argmax(-1, keepdim=True), 1.0)  # (..., S, K)
+        if not torch.is_grad_enabled():
+            return onehot.flatten(-2)
+        probs = logits.softmax(-1)
         return (onehot + probs - probs.detach()).flatten(-2)
 
     def step(self, h, z, action):
@@ -430,20 +435,26 @@ class RSSM(nn.Module):
         """p(z' | h): log-weights (..., C) of its components and each one's group logits (..., C, S, K). With one
         component (DreamerV3's) the S groups are independent, so an outcome spread over several groups can be
         sampled mixed with another ("chimeras"); with C > 1 a sample first picks a component, one coherent outcome."""
-        raw = self.prior_net(h)
+        weights, raw = self.components(self.prior_net(h))  # (..., C), (..., C, S*K)
+        return weights, self.logits(raw)
+
+    def components(self, raw):
+        """The prior net's output (..., C + C*S*K; C*S*K for one component) -> log-weights (..., C), raw group
+        logits (..., C, S*K)."""
         if self.C == 1:
-            return torch.zeros(*h.shape[:-1], 1, device=h.device), self.logits(raw)[..., None, :, :]
+            return torch.zeros(*raw.shape[:-1], 1, device=raw.device), raw[..., None, :]
         mix = (1 - self.unimix) * raw[..., :self.C].float().softmax(-1) + self.unimix / self.C  # (..., C), unimix as z's
-        return torch.log(mix), self.logits(raw[..., self.C:].unflatten(-1, (self.C, self.S * self.K)))
+        return torch.log(mix), raw[..., self.C:].unflatten(-1, (self.C, self.S * self.K))
 
     def sample_prior(self, h, generator=None):
-        """z' ~ p(z' | h): a component c ~ p(c | h) (Gumbel-max), then its groups: (..., D) -> (..., S*K)."""
-        weights, logits = self.prior(h)  # (..., C), (..., C, S, K)
+        """z' ~ p(z' | h): a component c ~ p(c | h) (Gumbel-max), then its groups: (..., D) -> (..., S*K). Only the
+        drawn component's groups are normalised: imagination, which draws thousands, pays for one, not C."""
+        weights, raw = self.components(self.prior_net(h))  # (..., C), (..., C, S*K)
         if self.C > 1:
             u = torch.rand(weights.shape, generator=generator, device=h.device).clamp(1e-20, 1.0)
             c = (weights - torch.log(-torch.log(u))).argmax(-1)  # (...)
-            logits = logits.gather(-3, c[..., None, None, None].expand(*c.shape, 1, self.S, self.K))
-        return self.sample(logits[..., 0, :, :], generator)
+            raw = raw.gather(-2, c[..., None, None].expand(*c.shape, 1, raw.shape[-1]))  # (..., 1, S*K)
+        return self.sample(self.logits(raw[..., 0, :]), generator)
 
     def observe_step(self, h, z, action, embed, is_first, generator=None):
         """One filtering step: (B, D), (B, S*K), (B, A), (B, E), (B,) -> h_t, z_t, posterior logits.
@@ -907,8 +918,7 @@ def train_step(wm, opt, replay, narrate, cfg: Config, rng):
     tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
                                              cfg.max_tokens), device=cfg.device)  # line 15
     batch = to_torch(chunk, wm.encoder.keys, cfg.device)
-    with mixed_precision(cfg):  # the forward pass only: backward runs each operation in its forward's type
-        loss, metrics, feat = world_model_loss(wm, batch, windows, tokens)  # lines 11-19
+    loss, metrics, feat = world_model_loss(wm, batch, windows, tokens)  # lines 11-19
     opt.zero_grad(set_to_none=True)
     loss.backward()
     metrics["grad_norm"] = nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)

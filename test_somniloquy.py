@@ -843,6 +843,18 @@ def test_imagination_samples_the_prior_not_the_posterior():
     assert (z_post.unflatten(-1, (4, 5)).argmax(-1) == 1).all()  # the posterior really says something else
 
 
+def test_latent_samples_are_one_hot_with_straight_through_gradients_and_the_same_without():
+    logits = torch.randn(6, 4, 5, requires_grad=True)
+    torch.manual_seed(0)
+    z = S.RSSM.sample(logits)  # (6, 20)
+    (z * torch.arange(20.0)).sum().backward()
+    assert logits.grad.abs().sum() > 0  # the gradient of the probabilities passes straight through
+    torch.manual_seed(0)
+    with torch.no_grad():
+        plain = S.RSSM.sample(logits)
+    assert torch.equal(plain, z.detach().round()) and (plain.unflatten(-1, (4, 5)).sum(-1) == 1).all()
+
+
 def test_one_percent_unimix_in_prior_posterior_and_actor():
     rssm = S.RSSM(6, 3, deter=8, stoch=4, classes=5, hidden=8)  # unimix 0.01 by default
     logits = rssm.logits(torch.tensor([[50.0, 0, 0, 0, 0] * 4]))  # a near one-hot raw distribution

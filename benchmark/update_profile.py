@@ -77,8 +77,8 @@ def one_update(run, clock):
     clock["optimiser"] += time.perf_counter() - t
     t = time.perf_counter()
     h, z = wm.rssm.split(feat.flatten(0, 1))
-    feats, actions = wm.rssm.imagine(h, z, cfg.horizon, run.ac.actor.sample)
-    with torch.no_grad():
+    with torch.no_grad(), S.mixed_precision(cfg):
+        feats, actions = wm.rssm.imagine(h, z, cfg.horizon, run.ac.actor.sample)
         reward, cont = wm.reward.predict(feats), wm.continues(feats)
         cont[:, 0] = 1.0 - batch["is_terminal"].flatten().float()
     clock["imagine"] += time.perf_counter() - t
