@@ -222,11 +222,18 @@ def two_hot(x, bins=TWO_HOT_BINS):
     hi = torch.searchsorted(bins, y.contiguous(), right=True).clamp(1, len(bins) - 1)  # (...)
     lo = hi - 1
     w_hi = (y - bins[lo]) / (bins[hi] - bins[lo])  # (...)
-    return (F.one_hot(lo, len(bins)) * (1 - w_hi).unsqueeze(-1)
-            + F.one_hot(hi, len(bins)) * w_hi.unsqueeze(-1))  # (..., 255)
+    out = torch.zeros(*x.shape, len(bins), device=x.device, dtype=y.dtype)  # scattered: no (..., 255) one-hots
+    return out.scatter_(-1, lo.unsqueeze(-1), (1 - w_hi).unsqueeze(-1)).scatter_add_(
+        -1, hi.unsqueeze(-1), w_hi.unsqueeze(-1))  # (..., 255)
 
 def two_hot_decode(logits, bins=TWO_HOT_BINS):
-    return symexp((logits.softmax(-1) * bins.to(logits.device)).sum(-1))  # (...)
+    return symexp((logits.softmax(-1) * bins.to(logits.device)).sum(-1))  # (...) (a product would be bf16 in autocast)
+
+def categorical(probs, generator=None):
+    """Indices (..., 1) drawn from probabilities (..., K) by inverse CDF: one uniform number per draw, where
+    Gumbel-max would need K (imagination draws millions of latent classes per update)."""
+    u = torch.rand((*probs.shape[:-1], 1), generator=generator, device=probs.device, dtype=probs.dtype)
+    return (probs.cumsum(-1) < u).sum(-1, keepdim=True).clamp(max=probs.shape[-1] - 1)  # (..., 1)
 
 def lambda_return(reward, cont, value, lam=0.95, gamma=0.997):
     """TD(lambda) returns along an imagined trajectory, bootstrapped with the critic.
@@ -417,14 +424,12 @@ class RSSM(nn.Module):
 
     @staticmethod
     def sample(logits, generator=None):
-        """Straight-through one-hot sample (Gumbel-max), flattened: (..., S, K) -> (..., S*K). Without gradients
-        (imagination) the straight-through terms are skipped: they add zero."""
-        u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
-        gumbel = -torch.log(-torch.log(u.clamp(1e-20, 1.0)))
-        onehot = torch.zeros_like(logits).scatter_(-1, (logits + gumbel).argmax(-1, keepdim=True), 1.0)  # (..., S, K)
+        """Straight-through one-hot sample, flattened: (..., S, K) -> (..., S*K). Without gradients (imagination)
+        the straight-through terms are skipped: they add zero."""
+        probs = logits.softmax(-1)  # (..., S, K)
+        onehot = torch.zeros_like(probs).scatter_(-1, categorical(probs, generator), 1.0)  # (..., S, K)
         if not torch.is_grad_enabled():
             return onehot.flatten(-2)
-        probs = logits.softmax(-1)
         return (onehot + probs - probs.detach()).flatten(-2)
 
     def step(self, h, z, action):
@@ -447,13 +452,12 @@ class RSSM(nn.Module):
         return torch.log(mix), raw[..., self.C:].unflatten(-1, (self.C, self.S * self.K))
 
     def sample_prior(self, h, generator=None):
-        """z' ~ p(z' | h): a component c ~ p(c | h) (Gumbel-max), then its groups: (..., D) -> (..., S*K). Only the
-        drawn component's groups are normalised: imagination, which draws thousands, pays for one, not C."""
+        """z' ~ p(z' | h): a component c ~ p(c | h), then its groups: (..., D) -> (..., S*K). Only the drawn
+        component's groups are normalised: imagination, which draws thousands, pays for one, not C."""
         weights, raw = self.components(self.prior_net(h))  # (..., C), (..., C, S*K)
         if self.C > 1:
-            u = torch.rand(weights.shape, generator=generator, device=h.device).clamp(1e-20, 1.0)
-            c = (weights - torch.log(-torch.log(u))).argmax(-1)  # (...)
-            raw = raw.gather(-2, c[..., None, None].expand(*c.shape, 1, raw.shape[-1]))  # (..., 1, S*K)
+            c = categorical(weights.exp(), generator)  # (..., 1)
+            raw = raw.gather(-2, c[..., None].expand(*c.shape, raw.shape[-1]))  # (..., 1, S*K)
         return self.sample(self.logits(raw[..., 0, :]), generator)
 
     def observe_step(self, h, z, action, embed, is_first, generator=None):
@@ -471,8 +475,8 @@ class RSSM(nn.Module):
         action that led to x_t), is_first (B, T). Returns h (B, T, D), z (B, T, S*K), logits (B, T, S, K)."""
         h, z = self.initial(embed.shape[0], embed.device)
         hs, zs, logits = [], [], []
-        for t in range(embed.shape[1]):
-            h, z, post = self.observe_step(h, z, action[:, t], embed[:, t], is_first[:, t])
+        for a, e, first in zip(action.unbind(1), embed.unbind(1), is_first.unbind(1)):  # unbind: one backward, not T
+            h, z, post = self.observe_step(h, z, a, e, first)
             hs.append(h), zs.append(z), logits.append(post)
         return torch.stack(hs, 1), torch.stack(zs, 1), torch.stack(logits, 1)
 
@@ -940,8 +944,7 @@ class Actor(nn.Module):
         return torch.log((1 - self.unimix) * probs + self.unimix / self.actions)  # (..., A)
 
     def sample(self, feat, generator=None):
-        probs = self.log_probs(feat).exp().reshape(-1, self.actions)  # (B, A)
-        return torch.multinomial(probs, 1, generator=generator).view(feat.shape[:-1])  # (...)
+        return categorical(self.log_probs(feat).exp(), generator).squeeze(-1)  # (...)
 
     def greedy(self, feat):
         return self.log_probs(feat).argmax(-1)  # (...)
