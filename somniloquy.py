@@ -99,8 +99,8 @@ class Config:
                                 "downloads, where the network allows")
     seed: int = flag(0, "seed of everything random in training: env, exploration, replay, networks", True)
     device: str = flag("cpu", "torch device, e.g. cpu or cuda")
-    precision: str = flag("auto", "imagination, language reward and actor-critic in bf16 (DreamerV3's mixed precision: "
-                          "matrix products in bfloat16; parameters, h, distributions and losses in float32) or fp32; "
+    precision: str = flag("auto", "actor-critic and online imagination in bf16 (DreamerV3's mixed precision: matrix "
+                          "products in bfloat16; parameters, h, distributions and losses in float32) or fp32; "
                           "auto: bf16 where the hardware computes it natively (a CPU with AMX, a GPU with bfloat16)",
                           choices=["auto", "bf16", "fp32"])
     scale: str = flag("laptop", "model sizes: laptop (the defaults, sized for 2 CPU cores) or paper (DreamerV3's L "
@@ -254,12 +254,12 @@ def lambda_return(reward, cont, value, lam=0.95, gamma=0.997):
     return torch.stack(out[::-1], -1)  # (..., L)
 
 def mixed_precision(cfg):
-    """The context that imagination, the language reward and the actor-critic's forward passes run in. DreamerV3
-    computes in bfloat16 and keeps its parameters and distributions in float32; here torch.autocast runs the matrix
-    products in bfloat16, and every network output that parameterises a distribution is cast back (the ``.float()``
-    calls), so softmaxes, samples, KLs and losses are float32; h stays float32 (bfloat16 * float32 is float32).
-    The world-model update stays float32: its scan multiplies 16 rows at a time, and on 2 CPU cores the casts
-    cost more than the bfloat16 products save (benchmark/results/speedup.md); imagination multiplies thousands."""
+    """The context that the actor-critic's forward passes and online imagination run in: products of thousands of
+    rows. DreamerV3 computes in bfloat16 and keeps its parameters and distributions in float32; here torch.autocast
+    runs the matrix products in bfloat16, and every network output that parameterises a distribution is cast back
+    (the ``.float()`` calls), so softmaxes, samples, KLs and losses are float32; h stays float32 (bfloat16 *
+    float32 is float32). Where the rows are few (the world model's scan of 16, BabyAI's 64 imagined plans and
+    their decoding), the casts cost more than bfloat16 saves on 2 CPU cores (measured), so those stay float32."""
     device = torch.device(cfg.device).type
     native = (torch.cuda.is_bf16_supported() if device == "cuda" else torch.cpu._is_amx_tile_supported())
     on = cfg.precision == "bf16" or (cfg.precision == "auto" and native)
@@ -1714,9 +1714,8 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
     bar = tqdm(range(1, cfg.policy_updates + 1), desc=f"policy ({cfg.reward})", unit="upd", dynamic_ncols=True)
     for update in bar:
         h, z = start_state(wm, obs0, cfg.imag_batch)  # (B, D), (B, S*K)
-        with mixed_precision(cfg):
-            feats, actions = wm.rssm.imagine(h, z, cfg.horizon, ac.actor.sample)  # (B, L+1, F), (B, L)  line 3
-            reward, cont = reward_fn(wm, feats, goal_ids)  # (B, L+1) each                                lines 4-13
+        feats, actions = wm.rssm.imagine(h, z, cfg.horizon, ac.actor.sample)  # (B, L+1, F), (B, L)   line 3
+        reward, cont = reward_fn(wm, feats, goal_ids)  # (B, L+1) each                                 lines 4-13
         row = {"update": update, "modelled_success": float((reward > 0.5).any(1).float().mean()),  # Figure 4
                **ac.update(feats, actions, reward, cont)}  # line 14
         if update % cfg.eval_every == 0 or update == cfg.policy_updates:
