@@ -375,7 +375,8 @@ class ConvDecoder(nn.Module):
 
     def mean(self, feat):
         x = self.inp(feat.flatten(0, -2)).unflatten(-1, (-1, 4, 4))  # (n, 8*depth, 4, 4)
-        return (self.net(x).float() + 0.5).permute(0, 2, 3, 1).unflatten(0, feat.shape[:-1])  # (..., 64, 64, 3) in ~[0, 1]
+        x = self.net(x).float() + 0.5  # (n, 3, 64, 64) in ~[0, 1]
+        return x.permute(0, 2, 3, 1).unflatten(0, feat.shape[:-1])  # (..., 64, 64, 3)
 
     def nll(self, feat, obs):
         return (self.mean(feat) - obs["image"].float() / 255.0).square().sum((-3, -2, -1))  # (B, T)
@@ -448,7 +449,7 @@ class RSSM(nn.Module):
         logits (..., C, S*K)."""
         if self.C == 1:
             return torch.zeros(*raw.shape[:-1], 1, device=raw.device), raw[..., None, :]
-        mix = (1 - self.unimix) * raw[..., :self.C].float().softmax(-1) + self.unimix / self.C  # (..., C), unimix as z's
+        mix = (1 - self.unimix) * raw[..., :self.C].float().softmax(-1) + self.unimix / self.C  # (..., C), as z's
         return torch.log(mix), raw[..., self.C:].unflatten(-1, (self.C, self.S * self.K))
 
     def sample_prior(self, h, generator=None):
@@ -1187,11 +1188,16 @@ def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
     for name, feats in (("posterior", post_feats), ("prior", prior_feats)):
         hyps = [wm.vocab.decode(ids) for i in range(0, len(windows), chunk)
                 for ids in wm.translator.greedy(feats[i:i + chunk], lengths[i:i + chunk]).cpu()]
-        exact = np.mean([hy == re for hy, re in zip(hyps, references)])
+        exact = np.array([hy == re for hy, re in zip(hyps, references)])  # (W,)
         bleu = np.mean([sentence_bleu4(hy, re) for hy, re in zip(hyps, references)])
-        report[name] = {"exact_match": float(exact), "bleu4": float(bleu),
+        quarter = np.minimum(4 * (windows[:, 2] - 1) // cfg.window, 3)  # (W,) which quarter of 1..M the length is in
+        by_length = {f"{q * cfg.window // 4 + 1}-{(q + 1) * cfg.window // 4}": float(exact[quarter == q].mean())
+                     for q in range(4) if (quarter == q).any()}  # open-loop errors grow with the steps imagined
+        report[name] = {"exact_match": float(exact.mean()), "bleu4": float(bleu), "exact_match_by_length": by_length,
                         "examples": [{"narration": re, "translation": hy}
-                                     for hy, re in list(zip(hyps, references))[:5]]}
+                                     for hy, re in list(zip(hyps, references))[:5]],
+                        "errors": [{"narration": re, "translation": hy, "length": int(n)} for hy, re, n
+                                   in zip(hyps, references, windows[:, 2]) if hy != re][:20]}
     wm.train()
     return report
 
@@ -1681,8 +1687,9 @@ def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
         for ex in report[name]["examples"][:2]:
             print(f"  [{name}] narration:   {ex['narration']}\n  [{name}] translation: {ex['translation']}")
     for name, what in kinds:
+        lengths = ", ".join(f"{k}: {100 * v:.0f}%" for k, v in report[name].get("exact_match_by_length", {}).items())
         print(f"translation exact match {100 * report[name]['exact_match']:.1f}%, BLEU-4 {report[name]['bleu4']:.2f} "
-              f"on {report['windows']} held-out windows, {what}")
+              f"on {report['windows']} held-out windows, {what}" + (f" (by window length {lengths})" * bool(lengths)))
 
 
 def goal_reward(cfg: Config, wm, goal_obj, wm_path, rng):

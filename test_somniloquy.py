@@ -383,6 +383,11 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
         assert os.path.exists(os.path.join(run_dir, name))
     lines = open(os.path.join(run_dir, "wm_metrics.jsonl")).read().splitlines()
     assert [json.loads(line)["updates"] for line in lines] == [2, 4]
+    report = json.load(open(os.path.join(run_dir, "wm_report.json")))
+    for kind in ("posterior", "prior"):  # exact match by window length, and the windows it missed
+        assert 0 < len(report[kind]["exact_match_by_length"]) <= 4
+        assert set(report[kind]["exact_match_by_length"]) <= {"1-8", "9-16", "17-24", "25-32"}
+        assert all(e["translation"] != e["narration"] and 1 <= e["length"] <= 32 for e in report[kind]["errors"])
     again = run_cli(*TINY, "--run-dir", run_dir, cwd=tmp_path)
     assert again.returncode == 0 and "reusing the world model" in again.stdout
     goal = run_cli(*TINY, *TINY_POLICY, "--goal", "go to the blue ball", "--run-dir", run_dir, cwd=tmp_path)

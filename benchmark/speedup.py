@@ -93,7 +93,8 @@ def main():
              f"`python benchmark/speedup.py --base {args.base} --repeats {args.repeats} --rounds {args.rounds}` "
              f"(this code: {head}, uncommitted changes included): {args.warmup} untimed updates, then "
              f"{args.repeats} timed, per side and round; the sides alternate, {args.threads} threads.", "",
-             "| what | code | median | p25 - p75 | min - max | timed updates |", "| --- | --- | --- | --- | --- | --- |"]
+             "| what | code | median | p25 - p75 | min - max | timed updates |",
+             "| --- | --- | --- | --- | --- | --- |"]
     for r in results:
         for side, label in (("base", args.base), ("this", "this code")):
             t = r[side]
