@@ -97,7 +97,7 @@ def authors_config_update(repeats=25):
     obs_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (10, 10, 3), np.uint8),
                                  "direction": gym.spaces.Discrete(4)})
     wm = S.WorldModel((S.GridEncoder, S.GridDecoder), obs_space, 3, narrators.BABYAI_VOCAB, cfg)
-    opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8)
+    opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8, fused=True)  # as Run's
     # real BabyAI actions, resets and narrations, each observation replaced by a random 10x10 symbolic grid
     # (the content does not change the cost); the step timed is the one training runs
     rng = np.random.default_rng(0)
