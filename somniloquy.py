@@ -1165,6 +1165,13 @@ def eval_generators(seed, device):
     rng = np.random.default_rng(seed)
     return rng, torch.Generator(device=device).manual_seed(int(rng.integers(2 ** 62)))
 
+def by_window_length(exact, lengths, M):
+    """Exact match (W,) bool by which quarter of 1..M each window's length (W,) falls in: {"1-8": rate, ...} for
+    M = 32. Open-loop (prior) errors grow with the steps imagined; this says how fast."""
+    quarter = np.minimum(4 * (np.asarray(lengths) - 1) // M, 3)  # (W,)
+    return {f"{q * M // 4 + 1}-{(q + 1) * M // 4}": float(np.mean(exact[quarter == q])) for q in range(4)
+            if (quarter == q).any()}
+
 @torch.no_grad()
 def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
     """Translate held-out windows from posterior latents and from prior latents imagined open-loop from the
@@ -1190,10 +1197,8 @@ def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
                 for ids in wm.translator.greedy(feats[i:i + chunk], lengths[i:i + chunk]).cpu()]
         exact = np.array([hy == re for hy, re in zip(hyps, references)])  # (W,)
         bleu = np.mean([sentence_bleu4(hy, re) for hy, re in zip(hyps, references)])
-        quarter = np.minimum(4 * (windows[:, 2] - 1) // cfg.window, 3)  # (W,) which quarter of 1..M the length is in
-        by_length = {f"{q * cfg.window // 4 + 1}-{(q + 1) * cfg.window // 4}": float(exact[quarter == q].mean())
-                     for q in range(4) if (quarter == q).any()}  # open-loop errors grow with the steps imagined
-        report[name] = {"exact_match": float(exact.mean()), "bleu4": float(bleu), "exact_match_by_length": by_length,
+        report[name] = {"exact_match": float(exact.mean()), "bleu4": float(bleu),
+                        "exact_match_by_length": by_window_length(exact, windows[:, 2], cfg.window),
                         "examples": [{"narration": re, "translation": hy}
                                      for hy, re in list(zip(hyps, references))[:5]],
                         "errors": [{"narration": re, "translation": hy, "length": int(n)} for hy, re, n

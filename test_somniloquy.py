@@ -319,37 +319,38 @@ def test_translator_loss_buckets_equal_one_padded_batch():
     assert translator.loss(feats, lengths, tokens, buckets=3).item() == pytest.approx(one.item(), rel=1e-5)
 
 
-def test_detached_translator_sends_no_gradient_into_the_rssm():
-    env = envs.make_env("babyai")
-    rng = np.random.default_rng(0)
+def babyai_replay(steps, rng):
     replay = S.Replay()
-    for ep in S.explore(env, 100, rng, rewarded=False):
+    for ep in S.explore(envs.make_env("babyai"), steps, rng, rewarded=False):
         replay.add_episode(ep)
+    return replay
+
+
+def world_model_batch(wm, cfg, replay, rng):
+    """A replayed 2 x 16 chunk as world_model_loss takes it: the batch, its translation windows and their tokens."""
+    chunk = replay.sample(2, 16, rng)
+    windows = S.cut_windows(chunk["is_first"], cfg.window, rng)
+    tokens = torch.as_tensor(S.narrate_windows(narrate_babyai, wm.vocab, chunk["narrator_state"], windows,
+                                               cfg.max_tokens))
+    return S.to_torch(chunk, wm.encoder.keys, "cpu"), windows, tokens
+
+
+def test_detached_translator_sends_no_gradient_into_the_rssm():
+    rng = np.random.default_rng(0)
+    replay = babyai_replay(100, rng)
     for detach in (False, True):
         wm, cfg = tiny_world_model("babyai", *(["--detach-translator"] if detach else []))
-        chunk = replay.sample(2, 16, rng)
-        windows = S.cut_windows(chunk["is_first"], cfg.window, rng)
-        tokens = torch.as_tensor(S.narrate_windows(narrate_babyai, wm.vocab, chunk["narrator_state"], windows,
-                                                   cfg.max_tokens))
-        _, metrics, _ = S.world_model_loss(wm, S.to_torch(chunk, wm.encoder.keys, "cpu"), windows, tokens)
+        _, metrics, _ = S.world_model_loss(wm, *world_model_batch(wm, cfg, replay, rng))
         metrics["loss/trans"].backward()
         grad = wm.rssm.gru.linear.weight.grad
         assert (grad is None or grad.abs().sum() == 0) == detach
 
 
 def test_mixed_precision_computes_products_in_bfloat16_and_distributions_in_float32():
-    env = envs.make_env("babyai")
     rng = np.random.default_rng(0)
-    replay = S.Replay()
-    for ep in S.explore(env, 100, rng, rewarded=False):
-        replay.add_episode(ep)
     wm, cfg = tiny_world_model("babyai", "--precision", "bf16")
     wm.eval()  # no dropout: both passes below see the same network
-    chunk = replay.sample(2, 16, rng)
-    windows = S.cut_windows(chunk["is_first"], cfg.window, rng)
-    tokens = torch.as_tensor(S.narrate_windows(narrate_babyai, wm.vocab, chunk["narrator_state"], windows,
-                                               cfg.max_tokens))
-    batch = S.to_torch(chunk, wm.encoder.keys, "cpu")
+    batch, windows, tokens = world_model_batch(wm, cfg, babyai_replay(100, rng), rng)
     torch.manual_seed(0)
     _, full, _ = S.world_model_loss(wm, batch, windows, tokens)
     ac = S.ActorCritic(wm.feat_size, wm.actions, cfg)
@@ -433,6 +434,12 @@ def test_prefix_encoding_equals_encoding_the_prefix_alone():
 
 GOAL = "go to the blue ball"
 GOAL_IDS = torch.tensor(BABYAI_VOCAB.encode(GOAL)[1:-1])
+
+
+def test_exact_match_by_window_length_quarters():
+    exact = np.array([True, False, True, True, False, True])
+    by = S.by_window_length(exact, [1, 8, 9, 16, 25, 32], 32)
+    assert by == {"1-8": 0.5, "9-16": 1.0, "25-32": 0.5}  # no window of 17-24 steps: no entry
 
 
 def test_entailment_is_a_substring_test_on_words():
