@@ -1172,6 +1172,11 @@ def by_window_length(exact, lengths, M):
     return {f"{q * M // 4 + 1}-{(q + 1) * M // 4}": float(np.mean(exact[quarter == q])) for q in range(4)
             if (quarter == q).any()}
 
+def missed_windows(hyps, references, lengths, at_most=20):
+    """The first ``at_most`` windows translated wrong, with their lengths: where the translations go wrong."""
+    return [{"narration": re, "translation": hy, "length": int(n)} for hy, re, n in zip(hyps, references, lengths)
+            if hy != re][:at_most]
+
 @torch.no_grad()
 def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
     """Translate held-out windows from posterior latents and from prior latents imagined open-loop from the
@@ -1201,8 +1206,7 @@ def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
                         "exact_match_by_length": by_window_length(exact, windows[:, 2], cfg.window),
                         "examples": [{"narration": re, "translation": hy}
                                      for hy, re in list(zip(hyps, references))[:5]],
-                        "errors": [{"narration": re, "translation": hy, "length": int(n)} for hy, re, n
-                                   in zip(hyps, references, windows[:, 2]) if hy != re][:20]}
+                        "errors": missed_windows(hyps, references, windows[:, 2])}
     wm.train()
     return report
 

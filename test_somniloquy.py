@@ -440,6 +440,8 @@ def test_exact_match_by_window_length_quarters():
     exact = np.array([True, False, True, True, False, True])
     by = S.by_window_length(exact, [1, 8, 9, 16, 25, 32], 32)
     assert by == {"1-8": 0.5, "9-16": 1.0, "25-32": 0.5}  # no window of 17-24 steps: no entry
+    missed = S.missed_windows(["a b", "c d", "e f"], ["a b", "c x", "e y"], [3, 9, 30], at_most=1)
+    assert missed == [{"narration": "c x", "translation": "c d", "length": 9}]  # right ones left out, then cut
 
 
 def test_entailment_is_a_substring_test_on_words():
