@@ -121,6 +121,9 @@ class Config:
     unimix: float = flag(0.01, "uniform mix into prior and posterior probabilities", True)
     free_bits: float = flag(1.0, "KL free bits (nats, on the KL summed over groups)", True)
     free_bits_dyn: float = flag(None, "free bits of the dynamics term alone; None: those of --free-bits", True)
+    free_bits_on: str = flag("mixture", "what the dynamics term's free bits clip, with --prior-components > 1: the "
+                             "mixture's whole KL, or its latent groups' part only, so that the outcome weights p(c|h) "
+                             "always learn (the same for one component)", True, choices=["mixture", "groups"])
     prior_components: int = flag(1, "components C of the prior p(z'|h): 1 is DreamerV3's S independent groups; more "
                                  "draw an outcome component c ~ p(c|h) first, then the groups given h and c (teleport 4, "
                                  "else 1)", True)
@@ -507,16 +510,33 @@ def kl_mixture(post, weights, prior):
     kl = kl_categorical(post[..., None, :, :], prior)  # (..., C)
     return -torch.logsumexp(weights - kl, -1)  # (...)
 
-def kl_losses(post, prior, free_bits, free_bits_dyn=None):
+def kl_mixture_parts(post, weights, prior):
+    """kl_mixture split at its tightest responsibilities r = p(c | z) into the latent groups' part
+    sum_c r_c KL(q || p_c) and the outcome's part KL(r || w); their sum is kl_mixture, value and gradient (r is
+    held fixed: at the optimum its own gradient vanishes). Same shapes as kl_mixture; two (...) tensors."""
+    kl = kl_categorical(post[..., None, :, :], prior)  # (..., C)
+    log_r = (weights - kl).log_softmax(-1).detach()  # (..., C)
+    return (log_r.exp() * kl).sum(-1), (log_r.exp() * (log_r - weights)).sum(-1)  # (...), (...)
+
+def kl_losses(post, prior, free_bits, free_bits_dyn=None, free_bits_on="mixture"):
     """DreamerV3's KL balancing: L_dyn trains the prior towards the posterior, L_rep the posterior towards
     the prior; each is clipped below at its free bits (``free_bits_dyn`` for L_dyn, default ``free_bits``) nats per
     step, so a KL already that small gives no gradient. post (B, T, S, K), prior = RSSM.prior's (log-weights
-    (B, T, C), logits (B, T, C, S, K)) -> two scalars."""
+    (B, T, C), logits (B, T, C, S, K)) -> two scalars.
+
+    With a mixture prior the clip on the whole KL leaves the outcome weights slack too: a step whose posterior
+    one component matches costs -log w_c, under 1 nat for any w_c above 1/e, so up to 63% of the weight may sit
+    on components that sample something else. ``free_bits_on="groups"`` clips only the groups' part of L_dyn;
+    KL(r || w) always trains the weights (issue 11)."""
     weights, logits = prior
-    dyn = kl_mixture(post.detach(), weights, logits)
+    fb_dyn = free_bits if free_bits_dyn is None else free_bits_dyn
+    if free_bits_on == "groups":
+        groups, outcome = kl_mixture_parts(post.detach(), weights, logits)  # (B, T) each
+        dyn = groups.clamp(min=fb_dyn) + outcome
+    else:
+        dyn = kl_mixture(post.detach(), weights, logits).clamp(min=fb_dyn)  # (B, T)
     rep = kl_mixture(post, weights.detach(), logits.detach())
-    return (dyn.clamp(min=free_bits if free_bits_dyn is None else free_bits_dyn).mean(),
-            rep.clamp(min=free_bits).mean())
+    return dyn.mean(), rep.clamp(min=free_bits).mean()
 
 class TwoHotHead(nn.Module):
     """Reward or critic head: 255-bin two-hot in symlog space, output zero-initialised (predicts 0 at first)."""
@@ -897,7 +917,7 @@ def world_model_loss(wm: WorldModel, batch, windows, tokens):
     cfg = wm.cfg
     feat, h, post = wm.observe(batch)  # (B, T, F), (B, T, D), (B, T, S, K)        lines 11, 13
     prior = wm.rssm.prior(h)  # (B, T, C), (B, T, C, S, K)
-    dyn, rep = kl_losses(post, prior, cfg.free_bits, cfg.free_bits_dyn)  # line 12
+    dyn, rep = kl_losses(post, prior, cfg.free_bits, cfg.free_bits_dyn, cfg.free_bits_on)  # line 12
     pred = wm.decoder.nll(feat, batch["obs"]).mean()
     metrics = {}
     if "reward" in batch:

@@ -122,6 +122,39 @@ def test_a_prior_mixture_samples_coherent_outcomes_and_its_kl_bound_is_exact_for
     assert S.kl_mixture(target, weights, both).tolist() == pytest.approx([np.log(2)] * 5, abs=1e-3)
 
 
+def test_free_bits_on_the_groups_alone_keep_training_the_outcome_weights():
+    """The deterministic-step case of issue 11: the posterior is exactly component 0, which holds 60% of the weight.
+    The mixture's KL is -log 0.6 = 0.51 nat, under the free bits: clipped whole, nothing moves the weights, and 40%
+    of the prior's samples come from the other component. Clipped on the groups only, the weights learn."""
+    post = torch.zeros(3, 4, 5)
+    post[..., 0] = 6.0
+    post = post.log_softmax(-1)  # (3, S=4, K=5)
+    other = torch.zeros(3, 4, 5)
+    other[..., 1] = 6.0
+    group_logits = torch.stack([post, other.log_softmax(-1)], 1)  # (3, C=2, 4, 5): component 0 is the posterior
+    raw = torch.tensor([[0.6, 0.4]]).log().repeat(3, 1).requires_grad_()  # (3, 2)
+    mixture = lambda: (raw.log_softmax(-1), group_logits)  # noqa: E731
+    groups, outcome = S.kl_mixture_parts(post, *mixture())
+    assert torch.allclose(groups + outcome, S.kl_mixture(post, *mixture()), atol=1e-5)
+    assert outcome.tolist() == pytest.approx([-np.log(0.6)] * 3, abs=0.01)
+    dyn, _ = S.kl_losses(post[:, None], tuple(x[:, None] for x in mixture()), free_bits=1.0)
+    dyn.backward()
+    assert raw.grad.abs().sum() == 0  # today's default: no gradient at all
+    dyn, _ = S.kl_losses(post[:, None], tuple(x[:, None] for x in mixture()), free_bits=1.0, free_bits_on="groups")
+    raw.grad = None
+    dyn.backward()
+    assert (raw.grad[:, 0] < 0).all()  # gradient descent raises component 0's weight
+    post.requires_grad_()  # with one component the two settings are the same loss
+    one = (torch.randn(3, 4, 5) * 3).requires_grad_()
+    for fb in (0.0, 1.0, 20.0):
+        a, b = (S.kl_losses(post[:, None], one_component(one[:, None]), fb, free_bits_on=on)[0] for on in
+                ("mixture", "groups"))
+        assert a.item() == pytest.approx(b.item(), abs=1e-5)
+        ga, = torch.autograd.grad(a, one)
+        gb, = torch.autograd.grad(b, one)
+        assert torch.allclose(ga, gb, atol=1e-6)
+
+
 # --- RSSM ------------------------------------------------------------------------------------------------
 
 def test_is_first_resets_h_z_and_previous_action():
