@@ -13,11 +13,12 @@ checked on real uses of the blue teleporter, where the landing is known: the pos
 one imagined step from that real state (``one_step_landing``): how many latent groups are random there,
 and both readings of the sampled landings. Last, whether the prior's error there is calibration (the wrong mass on
 coherent landings) or incoherence (samples that are no single landing), against an ordinary deterministic step as
-the control (``coherence_diagnosis``).
+the control (``coherence_diagnosis``). And how much of a run's headline TVD is the luck of its one final
+evaluation: the final model evaluated again with other evaluation seeds (``evaluation_spread``, ``--evals``).
 
 Writes benchmark/results/teleport_diagnosis[-TAG].{json,md}. Run from the repository root after
 benchmark/teleport.py:
-    python benchmark/teleport_diagnosis.py [RUN_DIR ...] [--plans 600] [--tag TAG]
+    python benchmark/teleport_diagnosis.py [RUN_DIR ...] [--plans 600] [--evals 10] [--tag TAG]
 """
 
 import argparse
@@ -136,7 +137,21 @@ def one_step_landing(env, wm, views, cfg, plans):
 
 
 @torch.no_grad()
-def diagnose(run_dir, plans):
+def evaluation_spread(env, wm, actor, cfg, evals):
+    """The final model's headline TVD over ``evals`` further evaluations (the evaluator of the run, 15 episodes, with
+    evaluation seeds the run never used): how far one evaluation's figure moves for one fixed model, beside how far
+    a perfect model's moves (its floor)."""
+    rows = [S.evaluate_tvd(env, wm, actor, cfg, seed=(cfg.seed, 3, i)) for i in range(evals)]
+    (tvd, tvd_std), (floor, floor_std) = [(float(np.mean(v)), float(np.std(v))) for v in
+                                          ([r["tvd"] for r in rows], [r["floor"] for r in rows])]
+    teleporters = sorted({t for r in rows for t in r["per_teleporter"]})
+    return {"evals": evals, "tvd": [round(r["tvd"], 3) for r in rows], "tvd_mean": round(tvd, 3),
+            "tvd_std": round(tvd_std, 3), "floor_mean": round(floor, 3), "floor_std": round(floor_std, 3),
+            "per_teleporter_mean": {t: round(float(np.mean([r["per_teleporter"][t] for r in rows
+                                                               if t in r["per_teleporter"]])), 3) for t in teleporters}}
+
+
+def diagnose(run_dir, plans, evals):
     env = envs.make_env("teleport")
     path = os.path.join(run_dir, "somniloquy.pt")
     wm, ckpt, cfg = S.load_world_model(path, S.parse_config(["--env", "teleport"]), S.ENVS["teleport"], adopt=True,
@@ -160,7 +175,14 @@ def diagnose(run_dir, plans):
             "tvd_world_model": round(tvd(model_counts, names), 3), "tvd_translator": round(tvd(said_counts, names), 3),
             "agreement": round(float(np.mean([m == s for m, s in zip(model, said)])), 3),
             "one_step": one_step_landing(env, wm, views, cfg, plans),
-            "coherence": coherence_diagnosis(env, wm, views, plans)}
+            "coherence": coherence_diagnosis(env, wm, views, plans),
+            "final_tvd": final_tvd(run_dir), "spread": evaluation_spread(env, wm, actor, cfg, evals) if evals else None}
+
+
+def final_tvd(run_dir):
+    """The headline of the run's own last evaluation (its metrics.jsonl)."""
+    rows = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
+    return [r for r in rows if "tvd" in r][-1]["tvd"]
 
 
 def embed_view(wm, view, n):
@@ -251,13 +273,14 @@ def main():
     parser.add_argument("run_dirs", nargs="*", help="default: every run of benchmark/teleport.py")
     parser.add_argument("--plans", type=int, default=600)
     parser.add_argument("--tag", default="", help="write teleport_diagnosis-TAG.{json,md} instead")
+    parser.add_argument("--evals", type=int, default=10, help="further evaluations of each final model (0: none)")
     args = parser.parse_args()
     name = "teleport_diagnosis" + (f"-{args.tag}" if args.tag else "")
     run_dirs = args.run_dirs or sorted(glob.glob(os.path.join("runs", "benchmark-teleport", "*")))
     run_dirs = [d for d in run_dirs if os.path.isfile(os.path.join(d, "somniloquy.pt"))]
     if not run_dirs:
         parser.error("no trained run found: run benchmark/teleport.py first, or name run directories")
-    results = [diagnose(d, args.plans) for d in run_dirs]
+    results = [diagnose(d, args.plans, args.evals) for d in run_dirs]
     os.makedirs(OUT, exist_ok=True)
     json.dump(results, open(os.path.join(OUT, name + ".json"), "w"), indent=2)
     lines = ["# Blue teleporter from the start state: the world model's landing vs the translator's", "",
@@ -293,6 +316,16 @@ def main():
                          f"{c['groups']} | {c['coherent']:.3f} | {c['independent']:.3f} | {mass} | {c['typical']:.3f} ("
                          + ", ".join(f"{v:.3f}" for v in c["typical_per_outcome"].values())
                          + f") | {c['typical_independent']:.3f} | {c['typical_ideal']:.3f} |")
+    if args.evals:
+        lines += ["", f"One final model, {args.evals} more evaluations (15 episodes each, evaluation seeds the run never "
+                  "used): how much of a run's headline is the evaluation's luck.", "",
+                  "| run | its final evaluation | further evaluations: mean ± std (range) | perfect model: mean ± std | "
+                  "per teleporter (mean) |", "| --- | --- | --- | --- | --- |"]
+        for r in results:
+            sp = r["spread"]
+            lines.append(f"| {r['run_dir']} | {r['final_tvd']:.3f} | {sp['tvd_mean']:.3f} ± {sp['tvd_std']:.3f} "
+                         f"({min(sp['tvd']):.3f}-{max(sp['tvd']):.3f}) | {sp['floor_mean']:.3f} ± {sp['floor_std']:.3f}"
+                         f" | {', '.join(f'{k} {v:.2f}' for k, v in sp['per_teleporter_mean'].items())} |")
     open(os.path.join(OUT, name + ".md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
 
