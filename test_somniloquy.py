@@ -144,8 +144,7 @@ def test_free_bits_on_the_groups_alone_keep_training_the_outcome_weights():
     raw.grad = None
     dyn.backward()
     assert (raw.grad[:, 0] < 0).all()  # gradient descent raises component 0's weight
-    post.requires_grad_()  # with one component the two settings are the same loss
-    one = (torch.randn(3, 4, 5) * 3).requires_grad_()
+    one = (torch.randn(3, 4, 5) * 3).requires_grad_()  # with one component the two settings are the same loss
     for fb in (0.0, 1.0, 20.0):
         a, b = (S.kl_losses(post[:, None], one_component(one[:, None]), fb, free_bits_on=on)[0] for on in
                 ("mixture", "groups"))

@@ -152,12 +152,12 @@ def movement_probe(wm, episodes, cfg, steps=400):
             loss.backward()
             opt.step()
         with torch.no_grad():
-            right = probe((x_held - mean) / std).argmax(-1) == held_moves  # (N,)
+            said = probe((x_held - mean) / std).argmax(-1)  # (N,)
+        right = said == held_moves  # (N,)
         result[name] = {"accuracy": float(right.float().mean()), "on_move_actions": float(right[moved_action].float().mean())}
-        if name == "feat_t = (h_t, z_t)":
-            with torch.no_grad():
-                said = [probe((make(p, n, a) - mean) / std).argmax(-1) for p, n, a, _ in rows[:cut]]
-            result["clause from the probe's moves"] = clause_agreement([m for *_, m in rows[:cut]], said, cfg.window)
+        if name == "feat_t = (h_t, z_t)":  # the held-out episodes' moves as this probe says them, episode by episode
+            held = [m for *_, m in rows[:cut]]
+            result["clause from the probe's moves"] = clause_agreement(held, said.split([len(m) for m in held]), cfg.window)
     return result
 
 
