@@ -138,13 +138,11 @@ def read_teleports(sentence: str):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Crafter: where the agent walks (the compass direction of its net displacement, an axis said only from two cells
-# on: one cell is a bump into a tree or a step there and back, and "stay" against "walk" hinged on it), then
-# everything it does, in time order with counts (an item collected and then used is still said), the creatures it
-# comes next to, health lost (and to what, where the state shows it) or regained, and death. No list of the
-# materials in view and no fixed block of vitals: a sentence says only what changes, so one constant sentence
-# scores low BLEU against narrations of play (benchmark/results/README.md measures it) and a good score means
-# something.
+# Crafter: where the agent walks (net compass direction), then everything it does, in time order with
+# counts (an item collected and then used is still said), the creatures it comes next to, health lost (and
+# to what, where the state shows it) or regained, and death. No list of the materials in view and no fixed
+# block of vitals: a sentence says only what changes, so one constant sentence scores low BLEU against
+# narrations of play (benchmark/results/README.md measures it) and a good score means something.
 # ---------------------------------------------------------------------------------------------------------
 
 CRAFTER_DOINGS = {  # achievement counter -> what the agent did (waking up is read from the sleeping flag)
@@ -158,10 +156,9 @@ CREATURES = ("cow", "zombie", "skeleton")
 HARMS = ("lose health to a zombie", "lose health to an arrow", "lose health to lava", "lose health from hunger",
          "lose health from thirst", "lose health from tiredness", "lose health")
 TIMES = {2: "twice", 3: "three times"}  # more than three: "many times"
-DEAD_ZONE = 1  # cells of net displacement per axis that still count as staying (a bump or a step back and forth)
 COMPASS = {(0, -1): "north", (0, 1): "south", (1, 0): "east", (-1, 0): "west", (1, -1): "north east",
            (-1, -1): "north west", (1, 1): "south east", (-1, 1): "south west"}
-CRAFTER_VOCAB = Vocab(" ".join(["i will walk stay nearby keep sleeping and then die fall asleep wake up",
+CRAFTER_VOCAB = Vocab(" ".join(["i will walk stay in place keep sleeping and then die fall asleep wake up",
                                 "regain health come next to a many times", *CRAFTER_DOINGS.values(), *CREATURES,
                                 *HARMS, *TIMES.values(), *COMPASS.values()]).split())
 
@@ -208,13 +205,13 @@ def narrate_crafter(states: np.ndarray) -> str:
     achieved = np.diff(states[:, CRAFTER_STATE["achievements"]], axis=0)  # (L-1, 22) new per step
     asleep = states[:, CRAFTER_STATE["sleeping"]].astype(bool)  # (L,)
     pos = states[:, CRAFTER_STATE["position"]]  # (L, 2)
-    heading = tuple(int(np.sign(d)) if abs(d) > DEAD_ZONE else 0 for d in pos[-1] - pos[0])  # (dx, dy) in -1, 0, 1
+    dx, dy = pos[-1] - pos[0]
     if asleep.all():
         sentence = "i will keep sleeping"
-    elif heading == (0, 0):
-        sentence = "i will stay nearby"
+    elif dx == 0 and dy == 0:
+        sentence = "i will stay in place"
     else:
-        sentence = f"i will walk {COMPASS[heading]}"
+        sentence = f"i will walk {COMPASS[int(np.sign(dx)), int(np.sign(dy))]}"
     near = {c: _next_to(view, c) for c in CREATURES}  # (L,) each
     events = [f"come next to a {c}" for c in CREATURES if near[c][0]]
     for t in range(1, len(states)):  # what happened on arriving in state t

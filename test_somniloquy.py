@@ -1183,38 +1183,29 @@ def test_crafter_narrator_on_scripted_trajectories():
     wood = [crafter_state(), crafter_state(wood=1, collect_wood=1), crafter_state(wood=2, collect_wood=2)]
     table = wood + [crafter_state(collect_wood=2, place_table=1)]  # the wood is used up: both are still said
     pickaxe = [crafter_state(wood=1), crafter_state(wood_pickaxe=1, make_wood_pickaxe=1)]
-    assert narrate(wood) == "i will stay nearby and collect wood twice"
-    assert narrate(table) == "i will stay nearby and collect wood twice then place a table"
-    assert narrate(pickaxe) == "i will stay nearby and make a wood pickaxe"
+    assert narrate(wood) == "i will stay in place and collect wood twice"
+    assert narrate(table) == "i will stay in place and collect wood twice then place a table"
+    assert narrate(pickaxe) == "i will stay in place and make a wood pickaxe"
     water = [crafter_state(drink=5), crafter_state(drink=6, collect_drink=1)]
-    assert narrate([at(s, 32, 32 - 2 * i) for i, s in enumerate(water)]) == "i will walk north and drink water"
+    assert narrate([at(s, 32, 32 - i) for i, s in enumerate(water)]) == "i will walk north and drink water"
     cow = [crafter_state(), crafter_state(view={(1, 0): "cow"}), crafter_state(food=9, eat_cow=1)]
     assert narrate([at(s, 32 + i, 32 + i) for i, s in enumerate(cow)]) == \
         "i will walk south east and come next to a cow then eat a cow"
     sleep = [at(crafter_state(energy=3), 32, 32), at(crafter_state(energy=3), 32, 32, True),
              at(crafter_state(energy=9), 32, 32, True), at(crafter_state(energy=9, wake_up=1), 32, 32)]
-    assert narrate(sleep) == "i will stay nearby and fall asleep then wake up"
+    assert narrate(sleep) == "i will stay in place and fall asleep then wake up"
     assert narrate(sleep[1:3]) == "i will keep sleeping"
     near = {(0, -1): "zombie"}
     zombie = [crafter_state(), crafter_state(view=near), crafter_state(view=near, health=7),
               crafter_state(view=near, health=5), crafter_state(defeat_zombie=1, health=5)]
-    assert narrate(zombie) == ("i will stay nearby and come next to a zombie then lose health to a zombie twice "
+    assert narrate(zombie) == ("i will stay in place and come next to a zombie then lose health to a zombie twice "
                                "then defeat a zombie")
     hunger = [crafter_state(food=0), crafter_state(food=0, health=8), crafter_state(food=0, health=0)]
-    assert narrate(hunger) == "i will stay nearby and lose health from hunger twice and die"
+    assert narrate(hunger) == "i will stay in place and lose health from hunger twice and die"
     lava = [crafter_state(view={(1, 0): "lava"}), at(crafter_state(health=0), 33, 32)]
-    assert narrate(lava) == "i will stay nearby and lose health to lava and die"  # one cell: within the dead zone
-    assert narrate([at(crafter_state(health=5), 32, 32), at(crafter_state(health=6), 30, 32)]) == \
+    assert narrate(lava) == "i will walk east and lose health to lava and die"
+    assert narrate([at(crafter_state(health=5), 32, 32), at(crafter_state(health=6), 31, 32)]) == \
         "i will walk west and regain health"
-
-
-def test_crafter_narrator_says_a_direction_only_from_two_cells_per_axis():
-    def walk(*path):
-        return narrators.narrate_crafter([at(crafter_state(), 32 + dx, 32 + dy) for dx, dy in [(0, 0), *path]])
-    assert walk((1, 0), (0, 0)) == walk((1, 1)) == walk((-1, 0)) == "i will stay nearby"  # a bump, a step back
-    assert walk((1, 0), (2, 0)) == "i will walk east"
-    assert walk((1, 0), (1, 1), (1, 2), (1, 3)) == "i will walk south"  # one cell east is not said
-    assert walk((-1, 0), (-2, 0), (-2, -1), (-2, -2)) == "i will walk north west"
 
 
 def test_crafter_narrator_says_at_least_4_words_from_its_closed_vocabulary():
