@@ -68,6 +68,13 @@ def test_lambda_return_by_hand():
     R0 = 1.0 + gamma * 1.0 * ((1 - lam) * 20.0 + lam * R1)  # = 1 + 0.9 * (10 + 1) = 10.9
     out = S.lambda_return(reward, cont, value, lam=lam, gamma=gamma)
     assert torch.allclose(out, torch.tensor([R0, R1]))
+    # no terminal state: the last return bootstraps from the critic, and lambda != 1 - lambda tells them apart
+    lam, value = 0.8, torch.tensor([10.0, 20.0, 30.0, 40.0])
+    R2 = 3.0 + gamma * (0.2 * 40.0 + 0.8 * 40.0)  # R_L = v_L = 40: 3 + 36 = 39
+    R1 = 2.0 + gamma * (0.2 * 30.0 + 0.8 * R2)  # 2 + 0.9 * 37.2 = 35.48
+    R0 = 1.0 + gamma * (0.2 * 20.0 + 0.8 * R1)  # 1 + 0.9 * 32.384 = 30.1456
+    out = S.lambda_return(torch.tensor([0.0, 1.0, 2.0, 3.0]), torch.ones(4), value, lam=lam, gamma=gamma)
+    assert torch.allclose(out, torch.tensor([R0, R1, R2]))
 
 
 def one_component(logits):
@@ -96,6 +103,25 @@ def test_free_bits_clip_small_kl_and_pass_large_kl():
     assert 0 < dyn.item() < 0.1 and rep.item() == pytest.approx(1.0)
     dyn.backward()
     assert near.grad.abs().sum() > 0
+
+
+def test_kl_balancing_trains_the_prior_with_l_dyn_the_posterior_with_l_rep_and_clips_each_step():
+    torch.manual_seed(0)
+    raw_post, raw_prior = torch.randn(2, 3, 4, 5, requires_grad=True), torch.randn(2, 3, 4, 5, requires_grad=True)
+    post, prior = raw_post.log_softmax(-1), raw_prior.log_softmax(-1)  # normalised, as RSSM.logits gives them
+    dyn, rep = S.kl_losses(post, one_component(prior), free_bits=0.0)
+    kl = (post.exp() * (post - prior)).sum((-2, -1)).mean()  # KL(post || prior) by its definition
+    assert dyn.item() == pytest.approx(kl.item()) and rep.item() == pytest.approx(kl.item())
+    for loss, trained, frozen in ((dyn, raw_prior, raw_post), (rep, raw_post, raw_prior)):
+        grads = torch.autograd.grad(loss, (trained, frozen), retain_graph=True, allow_unused=True)
+        assert grads[0].abs().sum() > 0  # L_dyn trains the prior, L_rep the posterior ...
+        assert grads[1] is None or grads[1].abs().sum() == 0  # ... and neither the other (the stop-gradients)
+    # free bits clip each step's KL, then average: steps of KL 0 and ~3.2 nats give (1 + 3.2) / 2, not max(1.6, 1)
+    post = torch.zeros(1, 2, 4, 5)
+    post[0, 1, :, 0] = 10.0  # step 1 nearly one-hot against a uniform prior; step 0 equal to it
+    big = S.kl_categorical(post[0, 1], torch.zeros(4, 5)).item()
+    dyn, rep = S.kl_losses(post, one_component(torch.zeros(1, 2, 4, 5)), free_bits=1.0)
+    assert big > 2.5 and dyn.item() == pytest.approx((1.0 + big) / 2) and rep.item() == pytest.approx((1.0 + big) / 2)
 
 
 def test_a_prior_mixture_samples_coherent_outcomes_and_its_kl_bound_is_exact_for_one_component():
@@ -743,6 +769,22 @@ def test_actor_critic_ignores_everything_after_a_terminal_state():
     assert loss["before"] != pytest.approx(loss["same"], abs=1e-7)
 
 
+def test_actor_critic_update_makes_rewarded_actions_likelier_and_raises_the_critic_towards_the_return():
+    torch.manual_seed(0)
+    ac = S.ActorCritic(12, 3, tiny_config("--actor-lr", "1e-2", "--critic-lr", "1e-2"))
+    feats, actions = torch.randn(8, 6, 12), torch.randint(0, 3, (8, 5))
+    reward, cont = torch.ones(8, 6), torch.ones(8, 6)  # every step rewarded: each return above the critic's 0
+
+    def taken():
+        return ac.actor.log_probs(feats[:, :-1]).gather(-1, actions.unsqueeze(-1)).mean().item()
+
+    before = taken()
+    assert torch.allclose(ac.critic.predict(feats), torch.zeros(8, 6), atol=1e-6)
+    ac.update(feats, actions, reward, cont)
+    assert taken() > before + 1e-3  # positive advantages: the actions taken became likelier
+    assert ac.critic.predict(feats).mean() > 0.002  # the critic moved up from 0, towards returns of ~5
+
+
 def test_plan_evaluation_stops_where_the_model_or_the_episode_ends():
     wm, cfg = tiny_world_model("babyai", "--horizon", "15")
     wm.eval()
@@ -864,6 +906,9 @@ def test_online_actor_critic_starts_from_every_replayed_posterior_state():
     seen = {}
     ac.update = lambda feats, actions, reward, cont: seen.update(feats=feats, actions=actions, reward=reward,
                                                                  cont=cont) or {}
+    with torch.no_grad():  # heads that say "reward 2" and "continue with probability sigmoid(3)" everywhere
+        wm.reward.net[-1].weight.zero_(), wm.reward.net[-1].bias.copy_(torch.log(S.two_hot(torch.tensor(2.0)) + 1e-30))
+        wm.cont[-1].weight.zero_(), wm.cont[-1].bias.fill_(3.0)
     feat = torch.randn(3, 5, wm.feat_size)  # (B, T, F) posterior feats of a replayed batch
     is_terminal = torch.zeros(3, 5, dtype=torch.bool)
     is_terminal[1, 2] = True
@@ -871,7 +916,8 @@ def test_online_actor_critic_starts_from_every_replayed_posterior_state():
     assert seen["feats"].shape == (15, 5, wm.feat_size) and seen["actions"].shape == (15, 4)
     assert torch.equal(seen["feats"][:, 0], feat.flatten(0, 1))  # every one of the B*T states is a start
     assert seen["cont"][:, 0].tolist() == [0.0 if i == 7 else 1.0 for i in range(15)]  # a terminal start
-    assert torch.allclose(seen["reward"], wm.reward.predict(seen["feats"]))  # the learned reward head
+    assert torch.allclose(seen["cont"][:, 1:], torch.sigmoid(torch.tensor(3.0)), atol=1e-3)  # the continue head
+    assert torch.allclose(seen["reward"], torch.tensor(2.0), atol=1e-3)  # the learned reward head
 
 
 def test_imagination_samples_the_prior_not_the_posterior():
@@ -894,7 +940,10 @@ def test_latent_samples_are_one_hot_with_straight_through_gradients_and_the_same
     torch.manual_seed(0)
     z = S.RSSM.sample(logits)  # (6, 20)
     (z * torch.arange(20.0)).sum().backward()
-    assert logits.grad.abs().sum() > 0  # the gradient of the probabilities passes straight through
+    probs = logits.detach().clone().requires_grad_()
+    (probs.softmax(-1).flatten(-2) * torch.arange(20.0)).sum().backward()
+    assert logits.grad.abs().sum() > 0  # the gradient of the probabilities passes straight through, unchanged
+    assert torch.allclose(logits.grad, probs.grad, atol=1e-6)
     torch.manual_seed(0)
     with torch.no_grad():
         plain = S.RSSM.sample(logits)

@@ -1,7 +1,9 @@
-"""Where an online update spends its time (issue 13): world model + translator, then the actor-critic.
+"""Where an update spends its time (issue 13): world model + translator, then the actor-critic; and Algorithm 2's
+policy update inside a frozen BabyAI world model.
 
-For each environment's default configuration, after a prefill of uniform-random steps, ``--repeats`` updates
-(after ``--warmup``) are split into phases with wall-clock timers, the same steps as ``Run.update``:
+For each environment's default configuration, after a prefill of uniform-random steps (BabyAI: 5,000 steps of
+exploration), ``--repeats`` updates (after ``--warmup``) are split into phases with wall-clock timers, the same steps
+as ``Run.update`` (BabyAI's world model has no actor-critic: its update ends with the optimiser):
   data        replay sample, translation windows, their narrations, tensors (train_step before the loss)
   forward     world_model_loss, split further into encoder, RSSM posterior scan, decoder likelihood,
               reward / continue heads, translator (the rest: KL, gathering windows, glue)
@@ -12,14 +14,25 @@ For each environment's default configuration, after a prefill of uniform-random 
 and one update more runs under torch.profiler for the operators that cost most (self CPU time). Python
 overhead shows as the gap between wall time and the operators' total.
 
+With ``--policy WORLD_MODEL`` (a trained BabyAI world_model.pt; its decoding lengths depend on the training) the
+policy phase of ``python somniloquy.py --env babyai --goal GOAL`` is profiled the same way, one update of
+``policy_phase`` split into:
+  start state   the posterior of the start state, 64 samples of z_0
+  imagine       64 imagined plans of 31 steps with the policy (Algorithm 2 line 3)
+  reward        the language reward: greedy translation of every prefix of every plan (lines 4-13)
+  ac update     the actor-critic's losses, backward and steps (line 14)
+  evaluate      one real-environment evaluation (10 episodes), made every 25 updates: its time / 25
+and the phase's whole time projected for its 500 updates.
+
 Writes benchmark/results/update_profile.{json,md}. Run from the repository root, alone on the machine:
-    python benchmark/update_profile.py [--envs teleport crafter] [--repeats 10] [--threads 2]
+    python benchmark/update_profile.py [--envs babyai teleport crafter] [--policy WORLD_MODEL] [--repeats 10]
 """
 
 import argparse
 import collections
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -28,6 +41,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import narrators  # noqa: E402
 import somniloquy as S  # noqa: E402
 from online_runs import machine  # noqa: E402
 
@@ -75,6 +89,8 @@ def one_update(run, clock):
     torch.nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
     run.opt.step()
     clock["optimiser"] += time.perf_counter() - t
+    if run.ac is None:  # BabyAI: the world model is trained alone, reward-free
+        return
     t = time.perf_counter()
     h, z = wm.rssm.split(feat.flatten(0, 1))
     with torch.no_grad(), S.mixed_precision(cfg):
@@ -89,7 +105,7 @@ def one_update(run, clock):
 
 def profile(env, repeats, warmup, threads, flags=()):
     torch.set_num_threads(threads)
-    cfg = S.parse_config(["--env", env, *flags])
+    cfg = S.parse_config(["--env", env, *(["--explore-steps", "5000"] if env == "babyai" else []), *flags])
     run = S.Run(cfg, S.ENVS[env], tempfile.mkdtemp())  # the prefill
     clock = collections.defaultdict(float)
     timed_parts(run.wm, clock)
@@ -116,18 +132,72 @@ def profile(env, repeats, warmup, threads, flags=()):
             "top_ops": [{"op": e.key, "self_s": e.self_cpu_time_total / 1e6, "calls": e.count} for e in top]}
 
 
+POLICY_PARTS = {"start state": "start_state", "reward": "translation_reward", "ac update": "update",
+                "evaluate": "evaluate_policy", "final plans and figures": ("evaluate_plans", "plot_plans", "plot_curves")}
+
+
+def profile_policy(world_model, goal, threads):
+    """The whole policy phase of ``somniloquy.py --env babyai --goal GOAL --world-model WORLD_MODEL`` (500 updates,
+    its evaluations and its final plans), each step's time summed by phase; the run's files go to a temporary copy."""
+    torch.set_num_threads(threads)
+    path = os.path.join(tempfile.mkdtemp(), "world_model.pt")
+    shutil.copy(world_model, path)
+    cfg = S.parse_config(["--env", "babyai", "--goal", goal, "--world-model", path])
+    spec = S.ENVS["babyai"]
+    wm, _, cfg = S.load_world_model(path, cfg, spec, adopt=True)
+    wm.eval().requires_grad_(False)
+    clock, saved = collections.defaultdict(float), {}
+
+    def timed(owner, attr, phase):
+        run = saved[(owner, attr)] = getattr(owner, attr)
+
+        def wrapper(*args, **kw):  # only the outermost timed call counts (the final plans imagine too)
+            if clock["in phase"]:
+                return run(*args, **kw)
+            t, clock["in phase"] = time.perf_counter(), True
+            try:
+                return run(*args, **kw)
+            finally:
+                clock[phase] += time.perf_counter() - t
+                clock["in phase"] = False
+        setattr(owner, attr, wrapper)
+
+    for phase, names in POLICY_PARTS.items():
+        for name in (names,) if isinstance(names, str) else names:
+            timed(S.ActorCritic if name == "update" else S, name, phase)
+    timed(wm.rssm, "imagine", "imagine")
+    try:
+        t = time.perf_counter()
+        report = S.policy_phase(wm, cfg, spec, narrators.parse_babyai_goal(cfg.goal), path)
+        total = time.perf_counter() - t
+    finally:
+        for (owner, attr), run in saved.items():
+            setattr(owner, attr, run)
+    clock.pop("in phase")
+    clock["the rest"] = total - sum(clock.values())
+    return {"world_model": world_model, "goal": goal, "threads": torch.get_num_threads(), "updates": cfg.policy_updates,
+            "total_s": total, "phases_s": dict(clock), "real_success": report["real_success"],
+            "first_full_success_update": report["first_full_success_update"]}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--envs", nargs="+", default=["teleport", "crafter"], choices=["teleport", "crafter"])
+    parser.add_argument("--envs", nargs="+", default=["babyai", "teleport", "crafter"],
+                        choices=["babyai", "teleport", "crafter"])
+    parser.add_argument("--policy", metavar="WORLD_MODEL", help="also profile the policy phase in this BabyAI world "
+                        "model (world_model.pt)")
+    parser.add_argument("--goal", default="go to the blue ball", help="the policy phase's goal")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("flags", nargs="*", help="flags for somniloquy.py's configuration (after --)")
     args = parser.parse_args()
+    policy = profile_policy(args.policy, args.goal, args.threads) if args.policy else None
     results = [profile(env, args.repeats, args.warmup, args.threads, args.flags) for env in args.envs]
-    json.dump({"machine": machine(), "results": results}, open(os.path.join(OUT, "update_profile.json"), "w"),
-              indent=2)
+    json.dump({"machine": machine(), "results": results, "policy": policy},
+              open(os.path.join(OUT, "update_profile.json"), "w"), indent=2)
     flags = f" -- {' '.join(args.flags)}" if args.flags else ""
+    flags = (f" --policy {args.policy} --goal '{args.goal}'" if args.policy else "") + flags
     lines = [f"# Where an online update spends its time ({machine()})", "",
              f"`python benchmark/update_profile.py --repeats {args.repeats} --threads {args.threads}{flags}`: each "
              "environment's configuration, mean seconds per update over the timed repeats (median wall time beside).",
@@ -144,6 +214,14 @@ def main():
                   "of the wall time is Python and the profiler's own cost).", "", "| operator | self s | calls |",
                   "| --- | --- | --- |"]
         lines += [f"| `{o['op']}` | {o['self_s']:.3f} | {o['calls']} |" for o in r["top_ops"]] + [""]
+    if policy:
+        wall = policy["total_s"]
+        lines += [f"## babyai policy phase (Algorithm 2): {wall:.1f} s for {policy['updates']} updates, "
+                  f"{policy['threads']} threads", "", f"`{policy['goal']}` in `{policy['world_model']}`: real success "
+                  f"{policy['real_success']}/10 (first 10/10 at update {policy['first_full_success_update']}).", "",
+                  "| phase | s | per update | share |", "| --- | --- | --- | --- |"]
+        lines += [f"| {k} | {v:.1f} | {v / policy['updates']:.3f} | {100 * v / wall:.0f}% |"
+                  for k, v in policy["phases_s"].items()] + [""]
     open(os.path.join(OUT, "update_profile.md"), "w").write("\n".join(lines))
     print("\n".join(lines))
 
