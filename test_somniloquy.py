@@ -59,6 +59,17 @@ def test_reward_head_starts_at_zero():
     assert torch.allclose(head.predict(torch.randn(5, 8)), torch.zeros(5), atol=1e-6)
 
 
+def test_two_hot_head_learns_a_target_value_itself():
+    torch.manual_seed(0)
+    head, feat = S.TwoHotHead(8, 16), torch.randn(32, 8)
+    opt = torch.optim.Adam(head.parameters(), lr=3e-2)
+    for _ in range(150):
+        opt.zero_grad()
+        head.loss(feat, torch.full((32,), 3.0)).mean().backward()
+        opt.step()
+    assert torch.allclose(head.predict(feat), torch.tensor(3.0), atol=0.1)  # 3, not symlog(3) = 1.39
+
+
 def test_lambda_return_by_hand():
     lam, gamma = 0.5, 0.9
     reward = torch.tensor([0.0, 1.0, 2.0])  # r_1 = 1 arrives in s_1, r_2 = 2 in s_2
@@ -199,6 +210,25 @@ def test_is_first_resets_h_z_and_previous_action():
     fresh_h, _, _ = rssm.observe(embed[:1, 2:], action[:1, 2:], is_first[:1, 2:] | (torch.arange(3) == 0))
     assert torch.allclose(fresh_h[0, 0], h[0, 2], atol=1e-6)
     assert not torch.allclose(h[0, 1], h[1, 1])
+
+
+def test_the_posterior_filter_carries_its_state_between_steps_and_matches_observe():
+    torch.manual_seed(0)
+    wm, cfg = tiny_world_model("babyai", "--unimix", "0")
+    env = envs.make_env("babyai")
+    obs0, _ = env.reset()
+    obs1, *_ = env.step(2)
+    for net in (wm.rssm.posterior_net, wm.rssm.prior_net):  # deterministic latents: one class each, so no draws
+        with torch.no_grad():
+            net[-1].weight.zero_(), net[-1].bias.copy_(torch.tensor([50.0] + [0.0] * (cfg.classes - 1)).repeat(cfg.stoch))
+    f = S.PosteriorFilter(wm).reset(obs0)
+    f.step(obs1, 2)
+    fresh = S.PosteriorFilter(wm).reset(obs1)
+    assert not torch.allclose(f.h, fresh.h)  # a step goes on from h_0, z_0 and the action, it does not restart
+    chunk = {**{k: np.stack([obs0[k], obs1[k]])[None] for k in wm.encoder.keys}, "action": np.array([[0, 2]]),
+             "is_first": np.array([[True, False]])}
+    _, h, _ = wm.observe(S.to_torch(chunk, wm.encoder.keys, "cpu"))  # (1, 2, D): the replay's pass, same two steps
+    assert torch.allclose(f.h, h[:, 1], atol=1e-5) and torch.allclose(fresh.h, S.PosteriorFilter(wm).reset(obs1).h)
 
 
 # --- replay windows --------------------------------------------------------------------------------------
@@ -391,6 +421,28 @@ def world_model_batch(wm, cfg, replay, rng):
     tokens = torch.as_tensor(S.narrate_windows(narrate_babyai, wm.vocab, chunk["narrator_state"], windows,
                                                cfg.max_tokens))
     return S.to_torch(chunk, wm.encoder.keys, "cpu"), windows, tokens
+
+
+def test_translator_loss_is_each_next_tokens_cross_entropy_summed_per_sentence():
+    torch.manual_seed(0)
+    tr = tiny_translator().eval()
+    feats, lengths = torch.randn(3, 5, 10), torch.tensor([5, 3, 1])
+    tokens = torch.tensor([[BOS, 5, 6, 7, EOS], [BOS, 8, EOS, PAD, PAD], [BOS, 9, 10, EOS, PAD]])
+    logp = tr(feats, lengths, tokens[:, :-1]).log_softmax(-1)  # (3, 4, V): the token after each of tokens 0..3
+    expected = -sum(logp[w, n, tokens[w, n + 1]] for w in range(3) for n in range(4) if tokens[w, n + 1] != PAD) / 3
+    assert tr.loss(feats, lengths, tokens).item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_windows_gather_the_latents_and_narrate_the_states_of_the_same_steps():
+    feat = (100 * torch.arange(2)[:, None, None] + torch.arange(6)[None, :, None]).float()  # (B=2, T=6, 1): 100 b + t
+    windows = np.array([[0, 1, 3], [1, 4, 2], [1, 0, 1]])  # (row, start, length)
+    got, lengths = S.gather_windows(feat, windows, max_len=4)
+    assert got[0, :3, 0].tolist() == [1, 2, 3] and got[1, :2, 0].tolist() == [104, 105] and got[2, 0, 0] == 100
+    assert lengths.tolist() == [3, 2, 1]
+    states = 100 * np.arange(2)[:, None] + np.arange(6)[None, :] + 3  # stand-in narrator states, step ids + 3
+    vocab = types.SimpleNamespace(encode=lambda words: [int(w) for w in words.split()])
+    tokens = S.narrate_windows(lambda window: " ".join(map(str, window)), vocab, states, windows, max_tokens=10)
+    assert tokens.tolist() == [[4, 5, 6], [107, 108, PAD], [103, PAD, PAD]]  # the same steps as the latents
 
 
 def test_detached_translator_sends_no_gradient_into_the_rssm():
@@ -794,10 +846,14 @@ def test_plan_evaluation_stops_where_the_model_or_the_episode_ends():
     full, records = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, whole_plan, seed=0)
     assert len(records) == 1 and len(records[0]["is_first"]) == 1 + sum(p["steps"] for p in full)
     assert [p["steps"] for p in full] == [15, 15, 15, 15, 4]  # the env's 64-step limit ends the last one
-    for p in full:
-        assert 0 <= p["bleu4"] <= 1 and len(p["narration"].split()) >= 4
+    for p in full:  # each plan's translation scored against the narration of its own execution
+        assert p["bleu4"] == pytest.approx(S.sentence_bleu4(p["plan"], p["narration"]))
+        assert p["narration"] == narrate_babyai(records[0]["narrator_state"][p["start"]:p["start"] + p["steps"] + 1])
+    greedy, read = wm.translator.greedy, []
+    wm.translator.greedy = lambda feats, lengths, **kw: read.append(lengths.tolist()) or greedy(feats, lengths, **kw)
     predicted, _ = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, lambda wm, feats: torch.tensor([7]), seed=0)
     assert [p["steps"] for p in predicted] == [6]  # the model predicts the end after 6 steps (7 latent states)
+    assert read == [[7]]  # ... and the translation reads those 7 only
     last, _ = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, lambda wm, feats: torch.tensor([15]), seed=0)
     assert [p["steps"] for p in last] == [14]  # an end predicted at the plan's last step but one still ends it
     steps = iter(range(1, 100))
