@@ -1453,7 +1453,8 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
     executing its policy for ``horizon`` steps. The headline ``tvd`` aggregates as the paper's authors do
     (``episode_averaged_tvd``), averaged over the teleporters used. Beside it, each with the floor a perfect model
     leaves with as many plans: the TVD per start state averaged over start states, and the TVD of the counts pooled
-    over all plans.
+    over all plans; and ``landings``, the pooled frequencies themselves (which region each teleporter was said to
+    lead to; "None": unreadable), to see where a teleporter's TVD comes from.
     """
     rng, gen = eval_generators(seed, cfg.device)
     f = PosteriorFilter(wm, gen)
@@ -1489,6 +1490,7 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
             "floor_tvd": float(np.mean(floor)) if floor else None, "pooled_tvd": mean_tvd(pooled),
             "pooled_floor_tvd": mean_tvd(tvd_of_readings(perfect_readings(readings_all, rng))),
             "pooled_per_teleporter": pooled, "start_states": len(per_start),
+            "landings": {t: {str(o): p for o, p in said.items()} for t, said in landing_frequencies(readings_all).items()},
             "unreadable": sum(r is None for r in readings_all) / max(1, len(readings_all)),
             "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
             "examples": examples}

@@ -145,10 +145,18 @@ def evaluation_spread(env, wm, actor, cfg, evals):
     (tvd, tvd_std), (floor, floor_std) = [(float(np.mean(v)), float(np.std(v))) for v in
                                           ([r["tvd"] for r in rows], [r["floor"] for r in rows])]
     teleporters = sorted({t for r in rows for t in r["per_teleporter"]})
+    landings = {t: collections.defaultdict(float) for t in teleporters}  # pooled frequencies, mean over evaluations
+    for t in teleporters:
+        used = [r["landings"][t] for r in rows if t in r["landings"]]
+        for said in used:
+            for region, p in said.items():
+                landings[t][region] += p / len(used)
     return {"evals": evals, "tvd": [round(r["tvd"], 3) for r in rows], "tvd_mean": round(tvd, 3),
             "tvd_std": round(tvd_std, 3), "floor_mean": round(floor, 3), "floor_std": round(floor_std, 3),
             "per_teleporter_mean": {t: round(float(np.mean([r["per_teleporter"][t] for r in rows
-                                                               if t in r["per_teleporter"]])), 3) for t in teleporters}}
+                                                               if t in r["per_teleporter"]])), 3) for t in teleporters},
+            "landings_mean": {t: {o: round(p, 3) for o, p in sorted(said.items(), key=lambda kv: -kv[1])}
+                              for t, said in landings.items()}}
 
 
 def diagnose(run_dir, plans, evals):
@@ -326,6 +334,15 @@ def main():
             lines.append(f"| {r['run_dir']} | {r['final_tvd']:.3f} | {sp['tvd_mean']:.3f} ± {sp['tvd_std']:.3f} "
                          f"({min(sp['tvd']):.3f}-{max(sp['tvd']):.3f}) | {sp['floor_mean']:.3f} ± {sp['floor_std']:.3f}"
                          f" | {', '.join(f'{k} {v:.2f}' for k, v in sp['per_teleporter_mean'].items())} |")
+        truth = {t: ", ".join(f"{narrators.REGION_OF[cell]} {p:.2f}" for cell, p in targets)
+                 for t, (_, _, targets) in envs.TELEPORTERS.items()}
+        lines += ["", "Where each teleporter's TVD comes from: the regions its uses were said to lead to (frequencies "
+                  "pooled over an evaluation's plans, mean of the further evaluations; None: unreadable).", "",
+                  "| run | teleporter | truth | said |", "| --- | --- | --- | --- |"]
+        for r in results:
+            for t, said in r["spread"]["landings_mean"].items():
+                lines.append(f"| {r['run_dir']} | {t} | {truth[t]} | "
+                             + ", ".join(f"{o} {p:.2f}" for o, p in said.items()) + " |")
     open(os.path.join(OUT, name + ".md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
 
