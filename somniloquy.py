@@ -1482,7 +1482,8 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
                     break
         returns.append(ret)
     readings_all = sum(episodes, [])
-    pooled = tvd_of_readings(readings_all)
+    landings = landing_frequencies(readings_all)
+    pooled = tvd_of_frequencies(landings)
     averaged = episode_averaged_tvd(episodes)
     return {"tvd": mean_tvd(averaged), "per_teleporter": averaged,
             "floor": mean_tvd(episode_averaged_tvd([perfect_readings(r, rng) for r in episodes])),
@@ -1490,8 +1491,7 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
             "floor_tvd": float(np.mean(floor)) if floor else None, "pooled_tvd": mean_tvd(pooled),
             "pooled_floor_tvd": mean_tvd(tvd_of_readings(perfect_readings(readings_all, rng))),
             "pooled_per_teleporter": pooled, "start_states": len(per_start),
-            "landings": {t: {str(o): p for o, p in said.items()}
-                         for t, said in landing_frequencies(readings_all).items()},
+            "landings": {t: {str(o): p for o, p in said.items()} for t, said in landings.items()},
             "unreadable": sum(r is None for r in readings_all) / max(1, len(readings_all)),
             "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
             "examples": examples}
