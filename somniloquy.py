@@ -142,10 +142,6 @@ class Config:
     ff: int = flag(256, "transformer feed-forward width", True)
     dropout: float = flag(0.1, "transformer dropout", True)
     window: int = flag(32, "longest latent window M the translator reads (>= horizon + 1)", True)
-    window_lengths: str = flag("random", "how line 14 cuts a replayed chunk into windows: random lengths 1..M (every "
-                               "prefix of a plan in distribution, for babyai's language reward) or fixed, the paper's "
-                               "reshape into M-step windows (shorter only at an episode's start or the chunk's end)",
-                               True, choices=["random", "fixed"])
     max_tokens: int = flag(96, "longest sentence N in tokens, BOS and EOS included", True)
     trans_windows: int = flag(48, "windows per update the translator trains on (a random subset of the cut)", True)
     beta_trans: float = flag(10.0, "weight of the translation loss in the world-model loss", True)
@@ -867,10 +863,9 @@ def to_torch(chunk, obs_keys, device):
             **{k: torch.as_tensor(chunk[k], device=device)
                for k in ("action", "is_first", "reward", "is_terminal") if k in chunk}}
 
-def cut_windows(is_first, max_len, rng, fixed=False):
-    """Line 14: cut each row of a chunk into consecutive windows of random length 1..max_len (or of max_len, the
-    paper's reshape, with ``fixed``) that never cross an episode start. is_first (B, T) bool -> int array (W, 3)
-    of (row, start, length)."""
+def cut_windows(is_first, max_len, rng):
+    """Line 14: cut each row of a chunk into consecutive windows of random length 1..max_len that never cross
+    an episode start. is_first (B, T) bool -> int array (W, 3) of (row, start, length)."""
     B, T = is_first.shape
     windows = []
     for b in range(B):
@@ -880,7 +875,7 @@ def cut_windows(is_first, max_len, rng, fixed=False):
         for seg_start, seg_end in zip(bounds[:-1], bounds[1:]):
             t = seg_start
             while t < seg_end:
-                length = min(max_len if fixed else int(rng.integers(1, max_len + 1)), seg_end - t)
+                length = min(int(rng.integers(1, max_len + 1)), seg_end - t)
                 windows.append((b, t, length))
                 t += length
     return np.array(windows, dtype=np.int64).reshape(-1, 3)
@@ -942,7 +937,7 @@ def train_step(wm, opt, replay, narrate, cfg: Config, rng):
     """One world-model + translator update on a replayed batch; returns metrics (the gradient norm included)
     and the batch's posterior feats (B, T, F) with its is_terminal flags (B, T) (None where reward-free)."""
     chunk = replay.sample(cfg.batch, cfg.seq_len, rng)  # line 10
-    windows = cut_windows(chunk["is_first"], cfg.window, rng, cfg.window_lengths == "fixed")  # line 14
+    windows = cut_windows(chunk["is_first"], cfg.window, rng)  # line 14
     if len(windows) > cfg.trans_windows:  # a random subset: the translator's cost grows with W
         windows = windows[rng.choice(len(windows), cfg.trans_windows, replace=False)]
     tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,

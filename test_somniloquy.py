@@ -247,14 +247,6 @@ def test_windows_never_cross_an_episode_start_and_cover_every_step():
     assert len(set(windows[:, 2])) > 10  # varied lengths
 
 
-def test_fixed_windows_are_the_papers_reshape_into_M_steps_cut_only_at_episode_starts():
-    is_first = np.zeros((2, 40), dtype=bool)
-    is_first[:, 0] = is_first[1, 21] = True  # row 1: a new episode at step 21
-    windows = S.cut_windows(is_first, 16, np.random.default_rng(0), fixed=True)
-    assert windows.tolist() == [[0, 0, 16], [0, 16, 16], [0, 32, 8],  # the chunk's end
-                                [1, 0, 16], [1, 16, 5], [1, 21, 16], [1, 37, 3]]  # the episode start at 21
-
-
 def test_replay_chunks_start_with_is_first():
     replay = S.Replay()
     for i in range(3):
@@ -462,20 +454,6 @@ def test_detached_translator_sends_no_gradient_into_the_rssm():
         metrics["loss/trans"].backward()
         grad = wm.rssm.gru.linear.weight.grad
         assert (grad is None or grad.abs().sum() == 0) == detach
-
-
-def test_train_step_narrates_the_windows_of_the_configured_cut():
-    replay = babyai_replay(100, np.random.default_rng(0))
-    for lengths, full in (("fixed", (0.7, 1.0)), ("random", (0.0, 0.3))):  # share of 8-step windows
-        wm, cfg = tiny_world_model("babyai", "--window", "8", "--horizon", "6", "--window-lengths", lengths,
-                                  "--trans-windows", "999")
-        said = []
-        narrate = lambda states: said.append(len(states)) or narrate_babyai(states)  # noqa: E731
-        opt = torch.optim.Adam(wm.parameters(), lr=1e-4)
-        for _ in range(3):
-            S.train_step(wm, opt, replay, narrate, cfg, np.random.default_rng(len(said)))
-        assert max(said) == 8 and full[0] <= np.mean(np.array(said) == 8) <= full[1], lengths  # fixed: shorter
-        # only before an episode start or at a chunk's end; random: each length 1..8 alike
 
 
 def test_mixed_precision_computes_products_in_bfloat16_and_distributions_in_float32():

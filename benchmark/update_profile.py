@@ -70,7 +70,7 @@ def one_update(run, clock):
     cfg, wm, rng = run.cfg, run.wm, run.rng
     t = time.perf_counter()
     chunk = run.replay.sample(cfg.batch, cfg.seq_len, rng)
-    windows = S.cut_windows(chunk["is_first"], cfg.window, rng, cfg.window_lengths == "fixed")
+    windows = S.cut_windows(chunk["is_first"], cfg.window, rng)
     if len(windows) > cfg.trans_windows:
         windows = windows[rng.choice(len(windows), cfg.trans_windows, replace=False)]
     tokens = torch.as_tensor(S.narrate_windows(run.spec.narrate, wm.vocab, chunk["narrator_state"], windows,
