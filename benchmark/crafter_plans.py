@@ -12,6 +12,9 @@ policy's return and achievements in the same world, against env steps.
 Writes benchmark/results/crafter.{json,md,png}. Run from the repository root:
     python benchmark/crafter_plans.py [--worlds 0 1] [--jobs 2] [-- extra flags for somniloquy.py]
 --jobs 2 runs two trainings at once, one CPU thread each (their wall times then are not the default run's).
+A trial of other settings names itself: --tag NAME puts its runs in runs/benchmark-crafter-NAME/ and its results
+in benchmark/results/crafter-NAME.*, e.g. python benchmark/crafter_plans.py --tag fixed --worlds 0 -- --window-lengths
+fixed (a finished run there is reused, not retrained).
 """
 
 import argparse
@@ -36,24 +39,29 @@ def summarise(setting, world, run):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--worlds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--tag", default="", help="a trial's name: its own run and result files")
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     args = parse_args(parser, OUT)
-    runs = [(setting, world, os.path.join("runs", f"crafter{'-detached' * (setting == 'detached')}-world{world}-seed0"),
-             ["--env", "crafter", "--world-seed", str(world), *args.extra])
-            for world in args.worlds for setting in SETTINGS]
+    args.name = "crafter" + (f"-{args.tag}" if args.tag else "")
+    run_dir = lambda setting, world: (  # noqa: E731
+        os.path.join("runs", f"benchmark-{args.name}", f"{setting.replace(' ', '-')}-world{world}") if args.tag
+        else os.path.join("runs", f"crafter{'-detached' * (setting == 'detached')}-world{world}-seed0"))
+    runs = [(setting, world, run_dir(setting, world), ["--env", "crafter", "--world-seed", str(world), *args.extra])
+            for world in args.worlds for setting in args.settings]
     run_settings(runs, args.jobs, summarise, lambda results: write(results, args),
                  lambda r: f"{r['setting']} world {r['world']}: plan BLEU-4 {r['final']['plan_bleu4']:.2f} (constant "
                            f"{r['final']['constant_bleu4']:.2f}), return {r['final']['return']:.2f} (random "
                            f"{r['final']['random_return']:.2f})")
-    print(open(os.path.join(OUT, "crafter.md")).read())
+    print(open(os.path.join(OUT, f"{args.name}.md")).read())
 
 
 def write(results, args):
     peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     json.dump({"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra,
                "peak_memory_mb_per_run": round(peak_mb), "results": results},
-              open(os.path.join(OUT, "crafter.json"), "w"), indent=2)
+              open(os.path.join(OUT, f"{args.name}.json"), "w"), indent=2)
     plot_settings(results, [("plan_bleu4", "plan-translation BLEU-4", (0, 1), "constant_bleu4"),
-                            ("return", "evaluation return", None, "random_return")], os.path.join(OUT, "crafter.png"))
+                            ("return", "evaluation return", None, "random_return")], os.path.join(OUT, f"{args.name}.png"))
     lines = [f"# Research questions 1 and 3 on Crafter ({machine()})", "",
              "Final evaluation of each run: 15 episodes of 16-state plans (the paper's), each translated before "
              "it is executed open-loop, BLEU-4 against the narration of its execution; the constant sentence is "
@@ -76,8 +84,8 @@ def write(results, args):
             lines.append(f"| **{setting}, mean ± std** | {len(runs)} worlds | {b:.3f} ± {bs:.3f} | "
                          f"{c:.3f} ± {cs:.3f} | {100 * e:.0f}% | {p:.3f} ± {ps:.3f} | {ret:.2f} ± {rs:.2f} "
                          f"({rr:.2f}) | {a:.1f} ± {as_:.1f} ({ra:.1f}) | | |")
-    lines += ["", f"- peak memory of a run: {round(peak_mb)} MB", "", "![curves](crafter.png)"]
-    open(os.path.join(OUT, "crafter.md"), "w").write("\n".join(lines) + "\n")
+    lines += ["", f"- peak memory of a run: {round(peak_mb)} MB", "", f"![curves]({args.name}.png)"]
+    open(os.path.join(OUT, f"{args.name}.md"), "w").write("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
