@@ -76,8 +76,11 @@ def flag(default, help_text, saved=False, **kw):
 
 ENV_DEFAULTS = {"babyai": {"horizon": 31, "eval_episodes": 10},  # a flag given always wins
                 "teleport": {"horizon": 15, "eval_episodes": 15, "prior_components": 4},  # issue 11: coherent landings
-                "crafter": {"horizon": 15, "eval_episodes": 15, "window": 16, "eval_steps": 10_000},
-                "thor": {"horizon": 15, "eval_episodes": 15, "window": 16, "eval_steps": 10_000}}
+                # windows up to 16 cut a 16 x 64 chunk into ~130: the translator trains on nearly all of them (the
+                # authors' 64 windows of 16 cover the whole batch); 48 left 63% of the batch untranslated (issue 10)
+                "crafter": {"horizon": 15, "eval_episodes": 15, "window": 16, "trans_windows": 128,
+                            "eval_steps": 10_000},
+                "thor": {"horizon": 15, "eval_episodes": 15, "window": 16, "trans_windows": 128, "eval_steps": 10_000}}
 PER_ENV = {k for defaults in ENV_DEFAULTS.values() for k in defaults}
 # --scale paper: DreamerV3's "L" model size (its 2023 paper, ~77M parameters) at the paper's train ratio 512 and
 # 1M env steps, with the translator of the paper's authors; for a GPU. Their own Crafter runs used ~100M

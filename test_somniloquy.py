@@ -1345,6 +1345,15 @@ def test_conv_encoder_decoder_shapes_and_gradients():
     assert dec.nll(feat, obs_exact).max() < 0.01 * nll.min()
 
 
+def test_crafters_translator_trains_on_nearly_every_window_of_a_replayed_chunk():
+    cfg, rng = S.parse_config(["--env", "crafter"]), np.random.default_rng(0)
+    is_first = np.zeros((cfg.batch, cfg.seq_len), dtype=bool)
+    is_first[:, 0] = True
+    cuts = [len(S.cut_windows(is_first, cfg.window, rng)) for _ in range(200)]  # ~130 windows up to 16 in 16 x 64
+    left_out = np.mean([max(0, n - cfg.trans_windows) / n for n in cuts])  # train_step's subset drops the rest
+    assert left_out < 0.05
+
+
 def test_the_paper_scale_preset_builds_on_cpu():
     cfg = S.parse_config(["--env", "crafter", "--scale", "paper"])
     assert (cfg.deter, cfg.cnn_depth, cfg.train_every, cfg.env_steps) == (S.PAPER_SCALE["deter"],
