@@ -84,7 +84,8 @@ def write(results, args):
             lines.append(f"| **{setting}, mean ± std** | {len(runs)} worlds | {b:.3f} ± {bs:.3f} | "
                          f"{c:.3f} ± {cs:.3f} | {100 * e:.0f}% | {p:.3f} ± {ps:.3f} | {ret:.2f} ± {rs:.2f} "
                          f"({rr:.2f}) | {a:.1f} ± {as_:.1f} ({ra:.1f}) | | |")
-    lines += ["", f"- peak memory of a run: {round(peak_mb)} MB", "", f"![curves]({args.name}.png)"]
+    lines += ["", f"- peak memory of a run this benchmark started: {round(peak_mb)} MB (a finished run is reused: "
+              "then only its report is redone)", "", f"![curves]({args.name}.png)"]
     open(os.path.join(OUT, f"{args.name}.md"), "w").write("\n".join(lines) + "\n")
 
 
