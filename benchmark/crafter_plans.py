@@ -13,8 +13,8 @@ Writes benchmark/results/crafter.{json,md,png}. Run from the repository root:
     python benchmark/crafter_plans.py [--worlds 0 1] [--jobs 2] [-- extra flags for somniloquy.py]
 --jobs 2 runs two trainings at once, one CPU thread each (their wall times then are not the default run's).
 A trial of other settings names itself: --tag NAME puts its runs in runs/benchmark-crafter-NAME/ and its results
-in benchmark/results/crafter-NAME.*, e.g. python benchmark/crafter_plans.py --tag fixed --worlds 0 -- --window-lengths
-fixed (a finished run there is reused, not retrained).
+in benchmark/results/crafter-NAME.*, e.g. python benchmark/crafter_plans.py --tag cnn16 --worlds 0 -- --cnn-depth 16
+(a finished run there is reused, not retrained).
 """
 
 import argparse
@@ -61,7 +61,8 @@ def write(results, args):
                "peak_memory_mb_per_run": round(peak_mb), "results": results},
               open(os.path.join(OUT, f"{args.name}.json"), "w"), indent=2)
     plot_settings(results, [("plan_bleu4", "plan-translation BLEU-4", (0, 1), "constant_bleu4"),
-                            ("return", "evaluation return", None, "random_return")], os.path.join(OUT, f"{args.name}.png"))
+                            ("return", "evaluation return", None, "random_return")],
+                  os.path.join(OUT, f"{args.name}.png"))
     lines = [f"# Research questions 1 and 3 on Crafter ({machine()})", "",
              "Final evaluation of each run: 15 episodes of 16-state plans (the paper's), each translated before "
              "it is executed open-loop, BLEU-4 against the narration of its execution; the constant sentence is "
