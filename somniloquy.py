@@ -1418,13 +1418,17 @@ def episode_averaged_tvd(episodes):
     those averaged over the episodes that used the teleporter, one TVD per teleporter. episodes: [readings].
     One difference: here a sentence that cannot be read is an outcome of probability 0 for every teleporter used
     (``landing_frequencies``); the authors' parser counts only a wrong continuation after a recognised use."""
-    per_episode = [landing_frequencies(readings) for readings in episodes]
+    return tvd_of_frequencies(mean_landing_frequencies([landing_frequencies(readings) for readings in episodes]))
+
+def mean_landing_frequencies(frequencies):
+    """[{teleporter: {outcome: frequency}}] -> per teleporter, each outcome's frequency averaged over the entries
+    that used the teleporter (0 where one of them never said that outcome)."""
     mean = {}
     for name in envs.TELEPORTERS:
-        used = [f[name] for f in per_episode if name in f]
+        used = [f[name] for f in frequencies if name in f]
         if used:
             mean[name] = {o: float(np.mean([f.get(o, 0.0) for f in used])) for o in set().union(*used)}
-    return tvd_of_frequencies(mean)
+    return mean
 
 def perfect_readings(readings, rng):
     """The same teleporter uses with every landing drawn from the true probabilities: what a perfect world

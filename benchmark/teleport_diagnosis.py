@@ -145,18 +145,13 @@ def evaluation_spread(env, wm, actor, cfg, evals):
     (tvd, tvd_std), (floor, floor_std) = [(float(np.mean(v)), float(np.std(v))) for v in
                                           ([r["tvd"] for r in rows], [r["floor"] for r in rows])]
     teleporters = sorted({t for r in rows for t in r["per_teleporter"]})
-    landings = {t: collections.defaultdict(float) for t in teleporters}  # pooled frequencies, mean over evaluations
-    for t in teleporters:
-        used = [r["landings"][t] for r in rows if t in r["landings"]]
-        for said in used:
-            for region, p in said.items():
-                landings[t][region] += p / len(used)
+    landings = S.mean_landing_frequencies([r["landings"] for r in rows])  # pooled frequencies, mean over evaluations
     return {"evals": evals, "tvd": [round(r["tvd"], 3) for r in rows], "tvd_mean": round(tvd, 3),
             "tvd_std": round(tvd_std, 3), "floor_mean": round(floor, 3), "floor_std": round(floor_std, 3),
             "per_teleporter_mean": {t: round(float(np.mean([r["per_teleporter"][t] for r in rows
                                                                if t in r["per_teleporter"]])), 3) for t in teleporters},
-            "landings_mean": {t: {o: round(p, 3) for o, p in sorted(said.items(), key=lambda kv: -kv[1])}
-                              for t, said in landings.items()}}
+            "landings_mean": {t: {o: round(p, 3) for o, p in sorted(landings[t].items(), key=lambda kv: -kv[1])}
+                              for t in teleporters}}
 
 
 def diagnose(run_dir, plans, evals):
