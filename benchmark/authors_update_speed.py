@@ -20,8 +20,12 @@ random uint8 64x64x3 images, one-hot random actions over 17, rewards, is_first o
 for the narrator random 7x9 local semantic grids and inventory / achievement dicts that drift over time (wood and
 saplings collected, food and drink falling), so that the narrations are real CrafterNarrator sentences.
 
-Run, from the repository root, with a Python that has their requirements (torch, numpy, ruamel.yaml, tensorboard,
-wandb, torcheval):
+Run, from the repository root, with a Python that has their requirements (torch, numpy, ruamel.yaml at their pinned
+0.17.4: later releases removed the ``safe_load`` that their setup_args and load_config below call; tensorboard, wandb,
+torcheval), e.g.
+    git clone https://github.com/m-barker/somniloquy-dreamer-v3 /tmp/authors   # commit f208f11 was timed
+    python3 -m venv /tmp/authors-venv
+    /tmp/authors-venv/bin/pip install torch==2.13.0 numpy ruamel.yaml==0.17.4 tensorboard wandb torcheval
     /tmp/authors-venv/bin/python benchmark/authors_update_speed.py --authors-repo /tmp/authors --repeats 25 --warmup 3
 """
 
