@@ -477,13 +477,13 @@ class RSSM(nn.Module):
         post = self.logits(self.posterior_net(torch.cat([h, embed], -1)))  # (B, S, K)
         return h, self.sample(post, generator), post
 
-    def observe(self, embed, action, is_first):
+    def observe(self, embed, action, is_first, generator=None):
         """Posterior pass over a replayed chunk: embed (B, T, E), action (B, T, A) one-hot of a_{t-1} (the
         action that led to x_t), is_first (B, T). Returns h (B, T, D), z (B, T, S*K), logits (B, T, S, K)."""
         h, z = self.initial(embed.shape[0], embed.device)
         hs, zs, logits = [], [], []
         for a, e, first in zip(action.unbind(1), embed.unbind(1), is_first.unbind(1)):  # unbind: one backward, not T
-            h, z, post = self.observe_step(h, z, a, e, first)
+            h, z, post = self.observe_step(h, z, a, e, first, generator)
             hs.append(h), zs.append(z), logits.append(post)
         return torch.stack(hs, 1), torch.stack(zs, 1), torch.stack(logits, 1)
 
@@ -575,11 +575,12 @@ class WorldModel(nn.Module):
         self.translator = Translator(feat, len(vocab), cfg.d_model, cfg.heads, cfg.enc_layers, cfg.dec_layers,
                                      cfg.ff, cfg.dropout, cfg.window, cfg.max_tokens)
 
-    def observe(self, batch):
-        """Posterior pass over a replayed chunk: feat (B, T, F), h (B, T, D), posterior logits (B, T, S, K)."""
+    def observe(self, batch, generator=None):
+        """Posterior pass over a replayed chunk: feat (B, T, F), h (B, T, D), posterior logits (B, T, S, K).
+        An evaluator passes its own ``generator``; training draws from torch's global one."""
         embed = self.encoder(batch["obs"])  # (B, T, E)
         action = F.one_hot(batch["action"], self.actions).float()  # (B, T, A)
-        h, z, post = self.rssm.observe(embed, action, batch["is_first"])
+        h, z, post = self.rssm.observe(embed, action, batch["is_first"], generator)
         return self.rssm.feat(h, z), h, post
 
     def continues(self, feat):
@@ -1309,12 +1310,13 @@ def constant_sentence(narrations):
     return collections.Counter(narrations).most_common(1)[0][0]
 
 @torch.no_grad()
-def posterior_window_scores(wm, records, narrate, length):
+def posterior_window_scores(wm, records, narrate, length, generator):
     """Translations of the posterior latents of consecutive ``length``-state windows of whole episodes (here the
     evaluation's, never replayed) vs their narration: BLEU-4 and exact match."""
     hyps, refs = [], []
     for ep in records:
-        feat, _, _ = wm.observe(to_torch({k: v[None] for k, v in ep.items()}, wm.encoder.keys, wm.cfg.device))
+        batch = to_torch({k: v[None] for k, v in ep.items()}, wm.encoder.keys, wm.cfg.device)
+        feat, _, _ = wm.observe(batch, generator)
         T = feat.shape[1]  # (1, T, F)
         windows = np.array([(0, s, min(length, T - s)) for s in range(0, T, length)])  # (W, 3)
         window_feats, lengths = gather_windows(feat, windows, length)  # (W, M, F), (W,)
@@ -1347,7 +1349,8 @@ def evaluate_plan_translation(env, wm, actor, cfg: Config, seed, narrate, unlock
                                     episodes=cfg.eval_episodes)
     narrations = [p["narration"] for p in plans]
     constant = constant_sentence(narrations)
-    posterior_bleu4, posterior_exact = posterior_window_scores(wm, records, narrate, cfg.horizon + 1)
+    posterior_bleu4, posterior_exact = posterior_window_scores(wm, records, narrate, cfg.horizon + 1,
+                                                               eval_generators((*seed, 1), cfg.device)[1])
     randoms = random_policy_episodes(env, cfg.eval_episodes, seed)
     unlocks = [unlocked(r) for r in records]
     return {"plan_bleu4": float(np.mean([p["bleu4"] for p in plans])),

@@ -1389,6 +1389,17 @@ def test_crafter_smoke_run_trains_online_scores_plans_and_refuses(tmp_path):
         assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
 
 
+@pytest.mark.parametrize("env_args", [TINY_TELEPORT, TINY_CRAFTER], ids=["teleport", "crafter"])
+def test_an_evaluation_draws_nothing_from_the_training_runs_random_stream(tmp_path, env_args):
+    # training samples latents and dropout from torch's global generator: an evaluation that drew from it too
+    # would make --eval-steps / --eval-episodes change the training run that follows it
+    torch.manual_seed(0)
+    run = S.Run(tiny_config(*env_args), S.ENVS[env_args[1]], str(tmp_path))
+    before = torch.get_rng_state()
+    run.evaluate()
+    assert torch.equal(torch.get_rng_state(), before)
+
+
 @pytest.mark.parametrize("args", [["--env", "minecraft"], ["--env", "crafter", "--world-seed", "one"],
                                   ["--env", "crafter", "--world-seed", "1.5"]])
 def test_crafter_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
