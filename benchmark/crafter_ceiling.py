@@ -96,9 +96,10 @@ def random_play(world, steps, length, samples, seed):
 @torch.no_grad()
 def run_plans(run_dir, samples):
     """The plans of a trained run's final evaluation (evaluate_crafter's), each replayed ``samples`` more times."""
-    cfg = S.parse_config(["--env", "crafter"])
-    wm, ckpt, cfg = S.load_world_model(os.path.join(run_dir, "somniloquy.pt"), cfg, S.ENVS["crafter"], adopt=True,
-                                       keys=S.ONLINE_KEYS)
+    path = os.path.join(run_dir, "somniloquy.pt")
+    world = S.read_checkpoint(path, "cpu")["settings"]["world_seed"]  # a run of any world, not only the default's
+    cfg = S.parse_config(["--env", "crafter", "--world-seed", str(world)])
+    wm, ckpt, cfg = S.load_world_model(path, cfg, S.ENVS["crafter"], adopt=True, keys=S.ONLINE_KEYS)
     wm.eval().requires_grad_(False)
     actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
     actor.load_state_dict(ckpt["actor"])
