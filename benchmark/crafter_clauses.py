@@ -211,10 +211,10 @@ def main():
         cut = max(1, len(episodes) // 5)  # at least one held-out episode, however few --steps gave
         held, train = episodes[:cut], episodes[cut:]
         before = S.posterior_window_scores(wm, held, S.ENVS["crafter"].narrate, cfg.horizon + 1,
-                                        S.eval_generators(cfg.seed, cfg.device)[1])[0]  # the same draws after
+                                        S.eval_generators(cfg.seed, cfg.device)[1])[0]  # the same draws before as after
         loss = retrain_translator(wm, cfg, train, args.retrain_translator)
         after = S.posterior_window_scores(wm, held, S.ENVS["crafter"].narrate, cfg.horizon + 1,
-                                        S.eval_generators(cfg.seed, cfg.device)[1])[0]  # the same draws before
+                                        S.eval_generators(cfg.seed, cfg.device)[1])[0]
         result["retrained translator"] = {
             "updates": args.retrain_translator, "episodes": len(train), "held_out_episodes": len(held),
             "held_out_posterior_bleu4_before": before, "held_out_posterior_bleu4_after": after, "last_loss": loss,
