@@ -1267,10 +1267,10 @@ def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_en
     Returns the plans (what was said, what happened, where in which episode; the first ``frames`` plans also
     with the pictures of their execution, ``env.frame()``) and the episodes as records (start_episode's keys).
     """
-    _, gen = eval_generators(seed, next(wm.parameters()).device)
+    rng, gen = eval_generators(seed, next(wm.parameters()).device)
     plans, records, f = [], [], PosteriorFilter(wm, gen)
     for episode in range(episodes):
-        obs, info = env.reset()
+        obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)  # teleports follow seed
         f.reset(obs)
         ep, done = start_episode(obs, info, rewarded=True), False
         while not done:

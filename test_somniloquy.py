@@ -862,6 +862,32 @@ def test_plan_evaluation_stops_where_the_model_or_the_episode_ends():
     assert [p["steps"] for p in real] == [15, 5]  # the real episode ends at its 20th step
 
 
+def test_plan_evaluation_of_one_seed_draws_the_same_teleports():
+    # a reused run redoes its report (plans.png, report.json's plan BLEU-4) on a fresh env: the teleports its plans
+    # meet must follow the evaluation's seed, not the entropy a fresh env's RNG starts from
+    wm, cfg = tiny_world_model("teleport", "--horizon", "3")
+    wm.eval()
+
+    class Scripted:  # forward, left, forward: from the start onto the blue teleporter (three landings)
+        def __init__(self):
+            self.actions = iter([2, 0, 2] * 99)
+
+        def greedy(self, feat):
+            return torch.full(feat.shape[:1], next(self.actions))
+
+    def landings(seed):
+        _, records = S.evaluate_plans(envs.make_env("teleport"), wm, Scripted(), narrators.narrate_teleport, 3,
+                                      lambda wm, feats: torch.tensor([feats.shape[1]]), seed=seed,
+                                      real_end=lambda info: info["narrator_state"][3] >= 0)
+        used = records[0]["narrator_state"][-1]  # (5,): x, y, direction, teleporter, destination
+        assert used[3] == 0  # the blue one
+        return int(used[4])
+
+    first = [landings(seed) for seed in range(8)]
+    assert [landings(seed) for seed in range(8)] == first  # a third of a chance each that it held unseeded
+    assert len(set(first)) > 1  # ... and the seed decides
+
+
 def test_predicted_plan_ends_from_the_continue_head_and_from_the_goal():
     wm = types.SimpleNamespace(continues=lambda feats: feats[..., 0])  # "not terminal" probability = feature 0
     feats = torch.ones(2, 5, 1)
