@@ -1270,7 +1270,7 @@ def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_en
     rng, gen = eval_generators(seed, next(wm.parameters()).device)
     plans, records, f = [], [], PosteriorFilter(wm, gen)
     for episode in range(episodes):
-        obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)  # a stochastic env draws from it
+        obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)  # stochastic envs draw from it
         f.reset(obs)
         ep, done = start_episode(obs, info, rewarded=True), False
         while not done:
