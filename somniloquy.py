@@ -130,6 +130,9 @@ class Config:
     prior_components: int = flag(1, "components C of the prior p(z'|h): 1 is DreamerV3's S independent groups; more "
                                  "draw an outcome component c ~ p(c|h) first, then the groups given h and c (teleport 4, "
                                  "else 1)", True)
+    relaxed_wta: float = flag(0.0, "with --prior-components > 1: share of the dynamics term's responsibilities spread "
+                              "evenly over the components, so that every component learns, not only the nearest "
+                              "(relaxed winner-takes-all; 0: the tightest bound)", True)
     beta_pred: float = flag(1.0, "weight of the prediction (reconstruction, reward, continue) loss", True)
     beta_dyn: float = flag(0.5, "weight of KL(sg(post) || prior)", True)
     beta_rep: float = flag(0.1, "weight of KL(post || sg(prior))", True)
@@ -198,6 +201,7 @@ def parse_config(argv=None) -> Config:
     checks = [(cfg.d_model % cfg.heads == 0, f"--d-model ({cfg.d_model}) must be divisible by --heads ({cfg.heads})"),
               (cfg.max_tokens >= 3, "--max-tokens must be at least 3 (BOS, one word, EOS)"),
               (0 <= cfg.unimix < 1 and 0 <= cfg.dropout < 1, "--unimix and --dropout must lie in [0, 1)"),
+              (0 <= cfg.relaxed_wta < 1, "--relaxed-wta must lie in [0, 1)"),
               (cfg.explore_steps >= cfg.seq_len, f"--explore-steps must be at least --seq-len ({cfg.seq_len})"),
               (cfg.env == "babyai" or cfg.goal is None, "--goal is for --env babyai; the others train on their reward"),
               (cfg.env == "babyai" or cfg.seq_len <= cfg.prefill < cfg.env_steps,
@@ -513,15 +517,20 @@ def kl_mixture(post, weights, prior):
     kl = kl_categorical(post[..., None, :, :], prior)  # (..., C)
     return -torch.logsumexp(weights - kl, -1)  # (...)
 
-def kl_mixture_parts(post, weights, prior):
+def kl_mixture_parts(post, weights, prior, relax=0.0):
     """kl_mixture split at its tightest responsibilities r = p(c | z) into the latent groups' part
     sum_c r_c KL(q || p_c) and the outcome's part KL(r || w); their sum is kl_mixture, value and gradient (r is
-    held fixed: at the optimum its own gradient vanishes). Same shapes as kl_mixture; two (...) tensors."""
-    kl = kl_categorical(post[..., None, :, :], prior)  # (..., C)
-    log_r = (weights - kl).log_softmax(-1).detach()  # (..., C)
-    return (log_r.exp() * kl).sum(-1), (log_r.exp() * (log_r - weights)).sum(-1)  # (...), (...)
+    held fixed: at the optimum its own gradient vanishes). Same shapes as kl_mixture; two (...) tensors.
 
-def kl_losses(post, prior, free_bits, free_bits_dyn=None, free_bits_on="mixture"):
+    ``relax`` > 0 takes r' = (1 - relax) r + relax / C instead, relaxed winner-takes-all (Rupprecht et al., 2017):
+    any r bounds the KL from above, and with the tightest one only the component nearest the posterior learns, so
+    at a 2-way landing one component can win both outcomes and sit between them while the others never move
+    there (the right purple teleporter, issue 11). The relaxed bound pulls every component a little."""
+    kl = kl_categorical(post[..., None, :, :], prior)  # (..., C)
+    r = (weights - kl).softmax(-1).detach() * (1 - relax) + relax / kl.shape[-1]  # (..., C)
+    return (r * kl).sum(-1), (torch.xlogy(r, r) - r * weights).sum(-1)  # (...), (...); xlogy: 0 log 0 = 0
+
+def kl_losses(post, prior, free_bits, free_bits_dyn=None, free_bits_on="mixture", relax=0.0):
     """DreamerV3's KL balancing: L_dyn trains the prior towards the posterior, L_rep the posterior towards
     the prior; each is clipped below at its free bits (``free_bits_dyn`` for L_dyn, default ``free_bits``) nats per
     step, so a KL already that small gives no gradient. post (B, T, S, K), prior = RSSM.prior's (log-weights
@@ -530,12 +539,12 @@ def kl_losses(post, prior, free_bits, free_bits_dyn=None, free_bits_on="mixture"
     With a mixture prior the clip on the whole KL leaves the outcome weights slack too: a step whose posterior
     one component matches costs -log w_c, under 1 nat for any w_c above 1/e, so up to 63% of the weight may sit
     on components that sample something else. ``free_bits_on="groups"`` clips only the groups' part of L_dyn;
-    KL(r || w) always trains the weights (issue 11)."""
+    KL(r || w) always trains the weights (issue 11). ``relax``: L_dyn by the relaxed bound (``kl_mixture_parts``)."""
     weights, logits = prior
     fb_dyn = free_bits if free_bits_dyn is None else free_bits_dyn
-    if free_bits_on == "groups":
-        groups, outcome = kl_mixture_parts(post.detach(), weights, logits)  # (B, T) each
-        dyn = groups.clamp(min=fb_dyn) + outcome
+    if free_bits_on == "groups" or relax:
+        groups, outcome = kl_mixture_parts(post.detach(), weights, logits, relax)  # (B, T) each
+        dyn = groups.clamp(min=fb_dyn) + outcome if free_bits_on == "groups" else (groups + outcome).clamp(min=fb_dyn)
     else:
         dyn = kl_mixture(post.detach(), weights, logits).clamp(min=fb_dyn)  # (B, T)
     rep = kl_mixture(post, weights.detach(), logits.detach())
@@ -921,7 +930,7 @@ def world_model_loss(wm: WorldModel, batch, windows, tokens):
     cfg = wm.cfg
     feat, h, post = wm.observe(batch)  # (B, T, F), (B, T, D), (B, T, S, K)        lines 11, 13
     prior = wm.rssm.prior(h)  # (B, T, C), (B, T, C, S, K)
-    dyn, rep = kl_losses(post, prior, cfg.free_bits, cfg.free_bits_dyn, cfg.free_bits_on)  # line 12
+    dyn, rep = kl_losses(post, prior, cfg.free_bits, cfg.free_bits_dyn, cfg.free_bits_on, cfg.relaxed_wta)  # line 12
     pred = wm.decoder.nll(feat, batch["obs"]).mean()
     metrics = {}
     if "reward" in batch:

@@ -193,6 +193,23 @@ def test_free_bits_on_the_groups_alone_keep_training_the_outcome_weights():
 
 # --- RSSM ------------------------------------------------------------------------------------------------
 
+def test_relaxed_winner_takes_all_moves_the_components_that_lose_and_still_bounds_the_kl():
+    torch.manual_seed(0)
+    post = torch.randn(3, 4, 5).log_softmax(-1)  # (3, S, K)
+    far = torch.randn(3, 4, 5).mul(4).log_softmax(-1)  # a component no posterior is near
+    group_logits = torch.stack([post, far], 1).requires_grad_()  # (3, C=2, 4, 5): component 0 is the posterior
+    weights = torch.tensor([[0.5, 0.5]]).log().repeat(3, 1)  # (3, 2)
+    tight = S.kl_mixture(post, weights, group_logits)  # (3,)
+    losing = {}
+    for relax in (0.0, 0.1):
+        dyn, _ = S.kl_losses(post[:, None], (weights[:, None], group_logits[:, None]), free_bits=0.0, relax=relax)
+        grad, = torch.autograd.grad(dyn, group_logits)
+        losing[relax] = grad[:, 1].abs().sum().item()
+        assert dyn.item() >= tight.mean().item() - 1e-5  # every r bounds the KL from above
+    assert losing[0.1] > 50 * losing[0.0]  # the tightest bound moves only the winner; the relaxed one both
+    assert S.parse_config(["--env", "teleport"]).relaxed_wta == 0.0
+
+
 def test_is_first_resets_h_z_and_previous_action():
     torch.manual_seed(0)
     cfg = tiny_config()

@@ -15,10 +15,13 @@ and both readings of the sampled landings. Last, whether the prior's error there
 coherent landings) or incoherence (samples that are no single landing), against an ordinary deterministic step as
 the control (``coherence_diagnosis``). And how much of a run's headline TVD is the luck of its one final
 evaluation: the final model evaluated again with other evaluation seeds (``evaluation_spread``, ``--evals``).
+Then the same one-step test at each of the four teleporters (``every_teleporter``), and whether the prior predicts
+the coin flips of its own data (``landing_fit``: its odds at real uses held out and, given the run's replay with
+``--replays``, at the uses it trained on).
 
 Writes benchmark/results/teleport_diagnosis[-TAG].{json,md}. Run from the repository root after
 benchmark/teleport.py:
-    python benchmark/teleport_diagnosis.py [RUN_DIR ...] [--plans 600] [--evals 10] [--tag TAG]
+    python benchmark/teleport_diagnosis.py [RUN_DIR ...] [--plans 600] [--evals 10] [--tag TAG] [--replays FILE ...]
 """
 
 import argparse
@@ -39,18 +42,43 @@ import somniloquy as S  # noqa: E402
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
-def landing_views(env):
-    """The observation right after the blue teleporter sends the agent to each destination region."""
+# Where the agent stands, and faces, to step onto each teleporter; and the blue landing that region is reached from
+# (the start room's only way out is the blue teleporter).
+APPROACH = {"blue": ((2, 8), 3), "green": ((2, 5), 3), "left purple": ((4, 7), 3), "right purple": ((6, 8), 3)}
+VIA = {"blue": None, "green": "green room", "left purple": "purple room", "right purple": "purple room"}
+MOVES = ((1, 0), (0, 1), (-1, 0), (0, -1))  # MiniGrid directions: east, south, west, north
+
+
+def route(start, goal):
+    """The shortest action sequence (0 left, 1 right, 2 forward) from pose ``start`` (x, y, dir) to pose ``goal``
+    over open cells, never onto a teleporter or the goal (breadth-first search)."""
+    free = {(x, y) for y, row in enumerate(envs.TELEPORT_LAYOUT) for x, c in enumerate(row) if c in ".A"}
+    paths, frontier = {start: []}, [start]
+    while frontier:
+        pose = frontier.pop(0)
+        if pose == goal:
+            return paths[pose]
+        x, y, d = pose
+        ahead = (x + MOVES[d][0], y + MOVES[d][1])
+        for action, nxt in ((0, (x, y, (d - 1) % 4)), (1, (x, y, (d + 1) % 4)),
+                            (2, (*ahead, d) if ahead in free else None)):
+            if nxt is not None and nxt not in paths:
+                paths[nxt], frontier = paths[pose] + [action], frontier + [nxt]
+    raise ValueError(f"no route from {start} to {goal}")
+
+
+def landing_views(env, name="blue"):
+    """The observation right after teleporter ``name`` sends the agent to each destination region."""
     views = {}
     for seed in range(100):
         env.reset(seed=seed)
         u = env.env.unwrapped
-        u.agent_pos, u.agent_dir = (2, 8), 3  # below the blue teleporter, facing it
+        u.agent_pos, u.agent_dir = APPROACH[name]  # in front of the teleporter, facing it
         obs, _, _, _, info = env.step(2)
         views[narrators.REGION_OF[tuple(info["narrator_state"][:2])]] = obs
-        if len(views) == len(envs.TELEPORTERS["blue"][2]):
+        if len(views) == len(envs.TELEPORTERS[name][2]):
             return views
-    raise RuntimeError("the blue teleporter did not reach all its destinations in 100 seeds")
+    raise RuntimeError(f"the {name} teleporter did not reach all its destinations in 100 seeds")
 
 
 def view_nll(wm, feats, views):
@@ -61,25 +89,35 @@ def view_nll(wm, feats, views):
                         for v in views.values()], -1)
 
 
-def blue_landing(sentence):
-    """Where a sentence says the blue teleporter led: a region, "no blue use" or "unreadable"."""
+def landing_said(sentence, name="blue"):
+    """Where a sentence says teleporter ``name`` led: a region, "no NAME use" or "unreadable"."""
     uses = narrators.read_teleports(sentence)
     if uses is None:
         return "unreadable"
-    return next((region for name, region in uses if name == "blue"), "no blue use")
+    return next((region for used, region in uses if used == name), f"no {name} use")
 
 
-def below_blue(env, wm, seed):
-    """Walk from the start (the blue room's corner, facing east) to below the blue teleporter, facing it:
-    forward, turn left, filtering the posterior along, so the latent is one the world model has seen in
-    training. Returns the filter and the observation there."""
-    obs, _ = env.reset(seed=seed)
-    f = S.PosteriorFilter(wm).reset(obs)
-    for action in (2, 0):
-        obs, _, _, _, _ = env.step(action)
-        f.step(obs, action)
-    assert tuple(env.env.unwrapped.agent_pos) == (2, 8) and env.env.unwrapped.agent_dir == 3
-    return f, obs
+def before_teleporter(env, wm, seed, name="blue"):
+    """Walk for real from the start (the blue room's corner, facing east) to the pose in front of teleporter
+    ``name``, facing it, filtering the posterior along, so the latent is one the world model has seen in training:
+    for blue forward and turn left; for the others through the blue teleporter first, from the first seed at or
+    after ``seed`` whose blue landing is the region that teleporter stands in. Returns the filter and the
+    observation there."""
+    for s in range(seed, seed + 100):
+        obs, _ = env.reset(seed=s)
+        f, u = S.PosteriorFilter(wm).reset(obs), env.env.unwrapped
+        legs = [APPROACH["blue"]] + ([] if name == "blue" else [None, APPROACH[name]])  # None: through blue
+        for leg in legs:
+            actions = [2] if leg is None else route((*u.agent_pos, u.agent_dir), (*leg[0], leg[1]))
+            for action in actions:
+                obs, _, _, _, info = env.step(action)
+                f.step(obs, action)
+            if leg is None and narrators.REGION_OF[tuple(u.agent_pos)] != VIA[name]:
+                break
+        else:
+            assert (tuple(u.agent_pos), u.agent_dir) == APPROACH[name]
+            return f, obs
+    raise RuntimeError(f"the blue teleporter never led to the {VIA[name]} in 100 seeds")
 
 
 @torch.no_grad()
@@ -88,7 +126,7 @@ def readers_on_real_uses(env, wm, views, cfg, uses=60):
     real blue-teleporter uses (start, forward, left, then forward into the teleporter)."""
     names, hits = list(views), {"world_model": 0, "translator": 0}
     for seed in range(uses):
-        f, _ = below_blue(env, wm, 1000 + seed)
+        f, _ = before_teleporter(env, wm, 1000 + seed)
         feats = [f.feat]
         obs, _, _, _, info = env.step(2)
         f.step(obs, 2)
@@ -108,8 +146,8 @@ def tvd(counts, names):
 
 
 @torch.no_grad()
-def one_step_landing(env, wm, views, cfg, plans):
-    """The prior's own landing, one step from a real state: posterior below the blue teleporter facing it,
+def one_step_landing(env, wm, views, cfg, plans, name="blue"):
+    """The prior's own landing, one step from a real state: posterior in front of teleporter ``name`` facing it,
     h' after "forward", z' sampled from the prior p(z' | h'), ``plans`` times (each from its own sample of
     the posterior, as the TVD evaluator's plans are). Returns how many latent groups are random there (mean
     entropy > 0.3 nats; S independent categoricals can only sample a coherent 3-way landing if one group
@@ -117,7 +155,7 @@ def one_step_landing(env, wm, views, cfg, plans):
     the view before the step) and the translator's reading of the two-step windows (state before, sampled
     landing)."""
     names = list(views)
-    f, before = below_blue(env, wm, 5)
+    f, before = before_teleporter(env, wm, 5, name)
     candidates = {**views, "no teleport": before}  # the prior may also imagine the step did nothing
     z0 = wm.rssm.sample(f.post.expand(plans, -1, -1))  # (n, S*K)
     forward = torch.nn.functional.one_hot(torch.full((plans,), 2), wm.actions).float()  # (n, A)
@@ -129,11 +167,142 @@ def one_step_landing(env, wm, views, cfg, plans):
     nll = view_nll(wm, landing, candidates)[:, 0]  # (n, 4)
     decoder = collections.Counter(list(candidates)[i] for i in nll.argmin(-1).tolist())
     windows = torch.cat([torch.cat([f.h.expand(plans, -1), z0], -1)[:, None], landing], 1)  # (n, 2, F)
-    said = collections.Counter(blue_landing(wm.vocab.decode(row))
+    said = collections.Counter(landing_said(wm.vocab.decode(row), name)
                                for row in wm.translator.greedy(windows, torch.full((plans,), 2)))
     return {"random_groups": int((entropy > 0.3).sum()), "groups": wm.rssm.S, "decoder": dict(decoder),
             "tvd_decoder": round(tvd(decoder, names), 3), "translator": dict(said),
             "tvd_translator": round(tvd(said, names), 3)}
+
+
+@torch.no_grad()
+def every_teleporter(env, wm, cfg, plans):
+    """One imagined step at each of the four teleporters, from a real state in front of it: the prior's landings
+    read by the decoder and by the translator (``one_step_landing``) and their coherence (``coherence``). Where
+    the plans of an evaluation lean (the 2-way teleporters), this says whether one step already leans."""
+    out = {}
+    for name in envs.TELEPORTERS:
+        views = landing_views(env, name)
+        f, _ = before_teleporter(env, wm, 5, name)
+        out[name] = {"one_step": one_step_landing(env, wm, views, cfg, plans, name),
+                     "coherence": coherence(wm, f, 2, views, plans)}
+    return out
+
+
+def pose_views(env, poses, name):
+    """For each landing of teleporter ``name``, the observation there of an agent facing each of ``poses``' directions
+    (n,) (the grid is static; a teleport keeps the direction), batched: a list over the landings of (n, 1, ...)."""
+    u, views = env.env.unwrapped, []
+    for cell, _ in envs.TELEPORTERS[name][2]:
+        per_pose = []
+        for d in poses.tolist():
+            u.agent_pos, u.agent_dir = cell, int(d)
+            per_pose.append(envs.minigrid_obs(u.gen_obs()))
+        views.append({k: torch.as_tensor(np.stack([v[k] for v in per_pose]))[:, None] for k in per_pose[0]})
+    return views
+
+
+@torch.no_grad()
+def landing_odds(env, wm, h, poses, name, samples=256):
+    """The prior's odds over teleporter ``name``'s landings at deterministic states h (n, D) whose agent arrives
+    facing poses' directions (n,): each landing's view there gives a posterior q_o = q(z | h, view); ``samples``
+    prior samples z ~ p(z | h) per state, each counted for the landing whose posterior gives it the highest
+    log-probability. Returns (n, O) frequencies, in the order of envs.TELEPORTERS[name]."""
+    post = torch.stack([wm.rssm.logits(wm.rssm.posterior_net(torch.cat([h, wm.encoder(v)[:, 0]], -1)))
+                        for v in pose_views(env, poses, name)], 1)  # (n, O, S, K) log-probs
+    z = wm.rssm.sample_prior(h.repeat_interleave(samples, 0)).unflatten(-1, post.shape[-2:])  # (n*m, S, K) one-hot
+    log_q = (z[:, None] * post.repeat_interleave(samples, 0)).sum((-2, -1))  # (n*m, O)
+    said = torch.nn.functional.one_hot(log_q.argmax(-1), post.shape[1]).float()  # (n*m, O)
+    return said.unflatten(0, (len(h), samples)).mean(1)  # (n, O)
+
+
+@torch.no_grad()
+def component_fit(env, wm, h, poses, name):
+    """Which mixture components carry teleporter ``name``'s landings at states h (n, D): for each landing o, the KL
+    from its posterior q_o to the component that fits it best, min_c KL(q_o || p_c) (nats: ~1 where a component is
+    that landing, ~10 where every component is a mix of landings), and the prior weight of the components that
+    fit o better than any other landing. Returns two lists over the landings, means over the states."""
+    post = torch.stack([wm.rssm.logits(wm.rssm.posterior_net(torch.cat([h, wm.encoder(v)[:, 0]], -1)))
+                        for v in pose_views(env, poses, name)], 1)  # (n, O, S, K)
+    weights, logits = wm.rssm.prior(h)  # (n, C), (n, C, S, K)
+    kl = S.kl_categorical(post[:, None], logits[:, :, None])  # (n, C, O)
+    served = torch.nn.functional.one_hot(kl.argmin(-1), post.shape[1]).float()  # (n, C, O)
+    return (kl.min(1).values.mean(0).round(decimals=2).tolist(),
+            (weights.exp()[..., None] * served).sum(1).mean(0).round(decimals=3).tolist())
+
+
+@torch.no_grad()
+def held_out_uses(env, wm, actor, episodes=200, explore=0.3):
+    """Real teleporter uses the run never trained on: ``episodes`` episodes on evaluation seeds training never used,
+    acting with the policy from the posterior, a uniform-random action instead with probability ``explore`` (so
+    that the teleporters the policy seldom takes are used too). Returns the deterministic state h_t of each use
+    step, filtered in context (n, D), and its narrator states (n, 5)."""
+    rng, gen = np.random.default_rng(7), torch.Generator().manual_seed(7)
+    hs, states = [], []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=20_000 + episode)
+        f, done = S.PosteriorFilter(wm, gen).reset(obs), False
+        while not done:
+            action = int(rng.integers(wm.actions)) if rng.random() < explore else int(actor.sample(f.feat, gen))
+            h = wm.rssm.step(f.h, f.z, torch.nn.functional.one_hot(torch.tensor([action]), wm.actions).float())
+            obs, _, terminated, truncated, info = env.step(action)
+            if info["narrator_state"][3] >= 0:
+                hs.append(h), states.append(info["narrator_state"])
+            f.step(obs, action)
+            done = terminated or truncated
+    return torch.cat(hs), torch.as_tensor(np.stack(states))
+
+
+def replay_uses(wm, replay, T=64):
+    """The teleporter uses of a run's own replay, filtered in context as training replays them (chunks of T steps,
+    each chunk's first step is_first, so uses there are left out): h_t (n, D) and narrator states (n, 5)."""
+    flat = {k: torch.as_tensor(np.asarray(v)) for k, v in replay.items()}
+    n = len(flat["action"]) // T * T
+    chunk = {k: v[:n].unflatten(0, (-1, T)) for k, v in flat.items()}  # (N, T, ...)
+    chunk["is_first"] = chunk["is_first"].clone()
+    chunk["is_first"][:, 0] = True
+    hs = torch.cat([wm.observe({"obs": {k: chunk[k][i:i + 64] for k in wm.encoder.keys},
+                                "action": chunk["action"][i:i + 64], "is_first": chunk["is_first"][i:i + 64]})[1]
+                    for i in range(0, len(chunk["action"]), 64)]).flatten(0, 1)  # (n, D)
+    use = (flat["narrator_state"][:n, 3] >= 0) & ~chunk["is_first"].flatten()  # (n,)
+    return hs[use], flat["narrator_state"][:n][use]
+
+
+@torch.no_grad()
+def landing_fit(env, wm, actor, replay=None):
+    """Does the prior predict coin flips it has seen? For each teleporter, the prior's odds over its landings
+    (``landing_odds``) at the step of real uses, in context: held out (``held_out_uses``) and, with ``replay`` (a
+    run's replay buffer), seen in training (``replay_uses``). A calibrated prior gives the truth at every state:
+    the mean TVD of a state's odds from the truth (``per_state_error``; ``perfect_error``: a perfect prior's, from
+    as many samples) measures its miscalibration. The prior's probability of the landing that did happen
+    (``p_actual``) above the truth's (1/2 or 1/3) on the replay, and not held out, says it memorised its data's draws.
+    Returns {teleporter: {"held_out": ..., "replay": ...}}."""
+    sets = {"held_out": held_out_uses(env, wm, actor), **({"replay": replay_uses(wm, replay)} if replay else {})}
+    out = {}
+    for i, (name, (_, _, targets)) in enumerate(envs.TELEPORTERS.items()):
+        truth = np.array([p for _, p in targets])
+        perfect = np.random.default_rng(0).multinomial(256, truth, size=10_000) / 256  # (10000, O)
+        out[name] = {}
+        for key, (hs, states) in sets.items():
+            at = (states[:, 3] == i).nonzero()[:, 0]
+            if len(at) == 0:
+                out[name][key] = {"uses": 0}
+                continue
+            landed = states[at, 4].numpy()
+            odds = landing_odds(env, wm, hs[at], states[at, 2], name).numpy()  # (m, O)
+            best_kl, weight = component_fit(env, wm, hs[at], states[at, 2], name)
+            out[name][key] = {"best_component_kl": best_kl, "component_weight": weight,"uses": len(at), "landings": np.bincount(landed, minlength=len(truth)).tolist(),
+                              "mean_odds": odds.mean(0).round(3).tolist(),
+                              "p_actual": round(float(odds[np.arange(len(at)), landed].mean()), 3),
+                              "p_truth": round(float(truth[landed].mean()), 3),
+                              "per_state_error": round(float(0.5 * np.abs(odds - truth).sum(-1).mean()), 3),
+                              "perfect_error": round(float(0.5 * np.abs(perfect - truth).sum(-1).mean()), 3)}
+    return out
+
+
+def landings_tvd(said, name):
+    """TVD of the regions a teleporter's uses were said to lead to (frequencies; None: unreadable) from the truth."""
+    truth = {narrators.REGION_OF[cell]: p for cell, p in envs.TELEPORTERS[name][2]}
+    return 0.5 * sum(abs(said.get(o, 0.0) - truth.get(o, 0.0)) for o in set(said) | set(truth))
 
 
 @torch.no_grad()
@@ -154,7 +323,15 @@ def evaluation_spread(env, wm, actor, cfg, evals):
                               for t in teleporters}}
 
 
-def diagnose(run_dir, plans, evals):
+def read_replay(path):
+    """A run's replay buffer: a copy of its resume.pt (written every --checkpoint-every updates, removed when the run
+    finishes) or an .npz of the same arrays."""
+    if path.endswith(".npz"):
+        return dict(np.load(path))
+    return {k: v.numpy() for k, v in torch.load(path, map_location="cpu", weights_only=False)["replay"].items()}
+
+
+def diagnose(run_dir, plans, evals, replay=None):
     env = envs.make_env("teleport")
     path = os.path.join(run_dir, "somniloquy.pt")
     wm, ckpt, cfg = S.load_world_model(path, S.parse_config(["--env", "teleport"]), S.ENVS["teleport"], adopt=True,
@@ -171,7 +348,7 @@ def diagnose(run_dir, plans, evals):
     sentences = [wm.vocab.decode(r) for r in wm.translator.greedy(feats, S.plan_lengths_from_continue(wm, feats))]
     nll = view_nll(wm, feats, views)[:, :8]  # (n, 8, 3): each landing view's NLL at each step
     model = [names[i] for i in (nll.flatten(1).argmin(1) % len(names)).tolist()]
-    said = [blue_landing(s) for s in sentences]
+    said = [landing_said(s) for s in sentences]
     model_counts, said_counts = collections.Counter(model), collections.Counter(said)
     return {"run_dir": run_dir, "plans": plans, "real_use_accuracy": readers_on_real_uses(env, wm, views, cfg),
             "world_model": dict(model_counts), "translator": dict(said_counts),
@@ -179,7 +356,10 @@ def diagnose(run_dir, plans, evals):
             "agreement": round(float(np.mean([m == s for m, s in zip(model, said)])), 3),
             "one_step": one_step_landing(env, wm, views, cfg, plans),
             "coherence": coherence_diagnosis(env, wm, views, plans),
-            "final_tvd": final_tvd(run_dir), "spread": evaluation_spread(env, wm, actor, cfg, evals) if evals else None}
+            "final_tvd": final_tvd(run_dir), "spread": evaluation_spread(env, wm, actor, cfg, evals) if evals else None,
+            "teleporters": every_teleporter(env, wm, cfg, plans),  # last: the figures above keep their random draws
+            "landing_fit": landing_fit(env, wm, actor, read_replay(replay) if replay else None),
+            "replay_file": replay}
 
 
 def final_tvd(run_dir):
@@ -262,7 +442,7 @@ def typical(post, sample, outcome_views, references=256, level=0.05):
 def coherence_diagnosis(env, wm, views, plans):
     """``coherence`` at the blue teleporter's landing (three outcomes, 1/3 each) and, as the control, at an ordinary
     deterministic step (the first step forward from the start, one outcome)."""
-    f, _ = below_blue(env, wm, 5)
+    f, _ = before_teleporter(env, wm, 5)
     landing = coherence(wm, f, 2, views, plans)
     obs, _ = env.reset(seed=5)
     start = S.PosteriorFilter(wm).reset(obs)
@@ -277,13 +457,18 @@ def main():
     parser.add_argument("--plans", type=int, default=600)
     parser.add_argument("--tag", default="", help="write teleport_diagnosis-TAG.{json,md} instead")
     parser.add_argument("--evals", type=int, default=10, help="further evaluations of each final model (0: none)")
+    parser.add_argument("--replays", nargs="+", default=[], help="each run's replay, in the order of the runs: a copy "
+                        "of its resume.pt taken before it finished, or an .npz (default: none)")
     args = parser.parse_args()
+    if args.replays and len(args.replays) != len(args.run_dirs):
+        parser.error(f"--replays names {len(args.replays)} files for {len(args.run_dirs)} runs")
     name = "teleport_diagnosis" + (f"-{args.tag}" if args.tag else "")
     run_dirs = args.run_dirs or sorted(glob.glob(os.path.join("runs", "benchmark-teleport", "*")))
     run_dirs = [d for d in run_dirs if os.path.isfile(os.path.join(d, "somniloquy.pt"))]
     if not run_dirs:
         parser.error("no trained run found: run benchmark/teleport.py first, or name run directories")
-    results = [diagnose(d, args.plans, args.evals) for d in run_dirs]
+    replays = dict(zip(args.run_dirs, args.replays))
+    results = [diagnose(d, args.plans, args.evals, replays.get(d)) for d in run_dirs]
     os.makedirs(OUT, exist_ok=True)
     json.dump(results, open(os.path.join(OUT, name + ".json"), "w"), indent=2)
     lines = ["# Blue teleporter from the start state: the world model's landing vs the translator's", "",
@@ -332,12 +517,44 @@ def main():
         truth = {t: ", ".join(f"{narrators.REGION_OF[cell]} {p:.2f}" for cell, p in targets)
                  for t, (_, _, targets) in envs.TELEPORTERS.items()}
         lines += ["", "Where each teleporter's TVD comes from: the regions its uses were said to lead to (frequencies "
-                  "pooled over an evaluation's plans, mean of the further evaluations; None: unreadable).", "",
-                  "| run | teleporter | truth | said |", "| --- | --- | --- | --- |"]
+                  "pooled over an evaluation's plans, mean of the further evaluations; None: unreadable), and their "
+                  "TVD from the truth: with thousands of plans, the model's own error more than the evaluation's "
+                  "luck.", "", "| run | teleporter | truth | said | TVD |", "| --- | --- | --- | --- | --- |"]
         for r in results:
             for t, said in r["spread"]["landings_mean"].items():
                 lines.append(f"| {r['run_dir']} | {t} | {truth[t]} | "
-                             + ", ".join(f"{o} {p:.2f}" for o, p in said.items()) + " |")
+                             + ", ".join(f"{o} {p:.2f}" for o, p in said.items()) + f" | {landings_tvd(said, t):.3f} |")
+            mean = np.mean([landings_tvd(said, t) for t, said in r["spread"]["landings_mean"].items()])
+            lines.append(f"| {r['run_dir']} | **mean over teleporters** | | | **{mean:.3f}** |")
+    lines += ["", "One imagined step at each teleporter, from a real state in front of it (reached by a real walk, "
+              f"through the blue teleporter for the others), {args.plans} prior samples: the share typical of each "
+              "true outcome (perfect prior: 0.95 in all, split as the truth), and the decoder's and the translator's "
+              "reading of the samples; beside it the plans' reading of that teleporter in the further evaluations.",
+              "", "| run | teleporter | typical of an outcome (per outcome) | decoder's reading | TVD | translator's "
+              "reading | TVD | plans, further evaluations: TVD |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        for t, d in r["teleporters"].items():
+            c, o = d["coherence"], d["one_step"]
+            plans = r["spread"]["landings_mean"].get(t) if r["spread"] else None
+            lines.append(f"| {r['run_dir']} | {t} | {c['typical']:.3f} ("
+                         + ", ".join(f"{k} {v:.3f}" for k, v in c["typical_per_outcome"].items())
+                         + f") | {o['decoder']} | {o['tvd_decoder']:.3f} | {o['translator']} | "
+                         f"{o['tvd_translator']:.3f} | {'' if plans is None else f'{landings_tvd(plans, t):.3f}'} |")
+    lines += ["", "Does the prior predict coin flips it has seen? At the step of real uses, filtered in context, the "
+              "prior's odds over the landings (256 prior samples a state, each counted for the landing whose posterior "
+              "gives it the highest log-probability, `landing_fit`): held out, 200 episodes on seeds training never "
+              "used, the policy acting with 30% random actions; seen in training, the uses in the run's own replay. "
+              "Per-state error: the mean TVD of a state's odds from the truth (a perfect prior's from as many samples "
+              "in brackets); p(landing that happened) against the truth's.", "",
+              "| run | teleporter | uses (landings) | mean odds | per-state error (perfect) | p(landing that happened) "
+              "(truth) |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        for t, d in r["landing_fit"].items():
+            for key, u in d.items():
+                lines.append(f"| {r['run_dir']} | {t}, {key.replace('_', ' ')} | {u['uses']} | " + (
+                    f"({', '.join(map(str, u['landings']))}) {', '.join(f'{p:.2f}' for p in u['mean_odds'])} | "
+                    f"{u['per_state_error']:.3f} ({u['perfect_error']:.3f}) | "
+                    f"{u['p_actual']:.3f} ({u['p_truth']:.3f}) |" if u["uses"] else " | | |"))
     open(os.path.join(OUT, name + ".md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
 
