@@ -191,8 +191,6 @@ def test_free_bits_on_the_groups_alone_keep_training_the_outcome_weights():
         assert torch.allclose(ga, gb, atol=1e-6)
 
 
-# --- RSSM ------------------------------------------------------------------------------------------------
-
 def test_relaxed_winner_takes_all_moves_the_components_that_lose_and_still_bounds_the_kl():
     torch.manual_seed(0)
     post = torch.randn(3, 4, 5).log_softmax(-1)  # (3, S, K)
@@ -209,6 +207,8 @@ def test_relaxed_winner_takes_all_moves_the_components_that_lose_and_still_bound
     assert losing[0.1] > 50 * losing[0.0]  # the tightest bound moves only the winner; the relaxed one both
     assert S.parse_config(["--env", "teleport"]).relaxed_wta == 0.0
 
+
+# --- RSSM ------------------------------------------------------------------------------------------------
 
 def test_is_first_resets_h_z_and_previous_action():
     torch.manual_seed(0)

@@ -290,12 +290,13 @@ def landing_fit(env, wm, actor, replay=None):
             landed = states[at, 4].numpy()
             odds = landing_odds(env, wm, hs[at], states[at, 2], name).numpy()  # (m, O)
             best_kl, weight = component_fit(env, wm, hs[at], states[at, 2], name)
-            out[name][key] = {"best_component_kl": best_kl, "component_weight": weight,"uses": len(at), "landings": np.bincount(landed, minlength=len(truth)).tolist(),
+            out[name][key] = {"uses": len(at), "landings": np.bincount(landed, minlength=len(truth)).tolist(),
                               "mean_odds": odds.mean(0).round(3).tolist(),
                               "p_actual": round(float(odds[np.arange(len(at)), landed].mean()), 3),
                               "p_truth": round(float(truth[landed].mean()), 3),
                               "per_state_error": round(float(0.5 * np.abs(odds - truth).sum(-1).mean()), 3),
-                              "perfect_error": round(float(0.5 * np.abs(perfect - truth).sum(-1).mean()), 3)}
+                              "perfect_error": round(float(0.5 * np.abs(perfect - truth).sum(-1).mean()), 3),
+                              "best_component_kl": best_kl, "component_weight": weight}
     return out
 
 
@@ -458,7 +459,7 @@ def main():
     parser.add_argument("--tag", default="", help="write teleport_diagnosis-TAG.{json,md} instead")
     parser.add_argument("--evals", type=int, default=10, help="further evaluations of each final model (0: none)")
     parser.add_argument("--replays", nargs="+", default=[], help="each run's replay, in the order of the runs: a copy "
-                        "of its resume.pt taken before it finished, or an .npz (default: none)")
+                        "of its resume.pt taken before it finished, an .npz, or - for none (default: none)")
     args = parser.parse_args()
     if args.replays and len(args.replays) != len(args.run_dirs):
         parser.error(f"--replays names {len(args.replays)} files for {len(args.run_dirs)} runs")
@@ -467,7 +468,7 @@ def main():
     run_dirs = [d for d in run_dirs if os.path.isfile(os.path.join(d, "somniloquy.pt"))]
     if not run_dirs:
         parser.error("no trained run found: run benchmark/teleport.py first, or name run directories")
-    replays = dict(zip(args.run_dirs, args.replays))
+    replays = {d: f for d, f in zip(args.run_dirs, args.replays) if f != "-"}
     results = [diagnose(d, args.plans, args.evals, replays.get(d)) for d in run_dirs]
     os.makedirs(OUT, exist_ok=True)
     json.dump(results, open(os.path.join(OUT, name + ".json"), "w"), indent=2)
@@ -545,16 +546,20 @@ def main():
               "gives it the highest log-probability, `landing_fit`): held out, 200 episodes on seeds training never "
               "used, the policy acting with 30% random actions; seen in training, the uses in the run's own replay. "
               "Per-state error: the mean TVD of a state's odds from the truth (a perfect prior's from as many samples "
-              "in brackets); p(landing that happened) against the truth's.", "",
+              "in brackets); p(landing that happened) against the truth's; per landing, the KL from its posterior to "
+              "the component that fits it best (nats: ~1 where a component is that landing) and the weight of the "
+              "components nearest it.", "",
               "| run | teleporter | uses (landings) | mean odds | per-state error (perfect) | p(landing that happened) "
-              "(truth) |", "| --- | --- | --- | --- | --- | --- |"]
+              "(truth) | best component's KL | its weight |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         for t, d in r["landing_fit"].items():
             for key, u in d.items():
                 lines.append(f"| {r['run_dir']} | {t}, {key.replace('_', ' ')} | {u['uses']} | " + (
                     f"({', '.join(map(str, u['landings']))}) {', '.join(f'{p:.2f}' for p in u['mean_odds'])} | "
                     f"{u['per_state_error']:.3f} ({u['perfect_error']:.3f}) | "
-                    f"{u['p_actual']:.3f} ({u['p_truth']:.3f}) |" if u["uses"] else " | | |"))
+                    f"{u['p_actual']:.3f} ({u['p_truth']:.3f}) | "
+                    f"{', '.join(f'{k:.1f}' for k in u['best_component_kl'])} | "
+                    f"{', '.join(f'{w:.2f}' for w in u['component_weight'])} |" if u["uses"] else " | | | | |"))
     open(os.path.join(OUT, name + ".md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
 
