@@ -202,13 +202,18 @@ def pose_views(env, poses, name):
 
 
 @torch.no_grad()
-def landing_odds(env, wm, h, poses, name, samples=256):
-    """The prior's odds over teleporter ``name``'s landings at deterministic states h (n, D) whose agent arrives
-    facing poses' directions (n,): each landing's view there gives a posterior q_o = q(z | h, view); ``samples``
-    prior samples z ~ p(z | h) per state, each counted for the landing whose posterior gives it the highest
-    log-probability. Returns (n, O) frequencies, in the order of envs.TELEPORTERS[name]."""
-    post = torch.stack([wm.rssm.logits(wm.rssm.posterior_net(torch.cat([h, wm.encoder(v)[:, 0]], -1)))
-                        for v in pose_views(env, poses, name)], 1)  # (n, O, S, K) log-probs
+def landing_posteriors(env, wm, h, poses, name):
+    """q_o = q(z | h, view) of each landing o of teleporter ``name`` at deterministic states h (n, D), the agent
+    arriving facing poses' directions (n,): (n, O, S, K) log-probs, in the order of envs.TELEPORTERS[name]."""
+    return torch.stack([wm.rssm.logits(wm.rssm.posterior_net(torch.cat([h, wm.encoder(v)[:, 0]], -1)))
+                        for v in pose_views(env, poses, name)], 1)
+
+
+@torch.no_grad()
+def landing_odds(wm, h, post, samples=256):
+    """The prior's odds over a teleporter's landings at deterministic states h (n, D), given each landing's
+    posterior there (``landing_posteriors``, post (n, O, S, K)): ``samples`` prior samples z ~ p(z | h) per state,
+    each counted for the landing whose posterior gives it the highest log-probability. Returns (n, O) frequencies."""
     z = wm.rssm.sample_prior(h.repeat_interleave(samples, 0)).unflatten(-1, post.shape[-2:])  # (n*m, S, K) one-hot
     log_q = (z[:, None] * post.repeat_interleave(samples, 0)).sum((-2, -1))  # (n*m, O)
     said = torch.nn.functional.one_hot(log_q.argmax(-1), post.shape[1]).float()  # (n*m, O)
@@ -216,13 +221,12 @@ def landing_odds(env, wm, h, poses, name, samples=256):
 
 
 @torch.no_grad()
-def component_fit(env, wm, h, poses, name):
-    """Which mixture components carry teleporter ``name``'s landings at states h (n, D): for each landing o, the KL
-    from its posterior q_o to the component that fits it best, min_c KL(q_o || p_c) (nats: ~1 where a component is
-    that landing, ~10 where every component is a mix of landings), and the prior weight of the components that
-    fit o better than any other landing. Returns two lists over the landings, means over the states."""
-    post = torch.stack([wm.rssm.logits(wm.rssm.posterior_net(torch.cat([h, wm.encoder(v)[:, 0]], -1)))
-                        for v in pose_views(env, poses, name)], 1)  # (n, O, S, K)
+def component_fit(wm, h, post):
+    """Which mixture components carry a teleporter's landings at states h (n, D), given their posteriors post
+    (n, O, S, K): for each landing o, the KL from its posterior q_o to the component that fits it best,
+    min_c KL(q_o || p_c) (nats: ~1 where a component is that landing, ~10 where every component is a mix of
+    landings), and the prior weight of the components that fit o better than any other landing. Returns two lists
+    over the landings, means over the states."""
     weights, logits = wm.rssm.prior(h)  # (n, C), (n, C, S, K)
     kl = S.kl_categorical(post[:, None], logits[:, :, None])  # (n, C, O)
     served = torch.nn.functional.one_hot(kl.argmin(-1), post.shape[1]).float()  # (n, C, O)
@@ -288,8 +292,9 @@ def landing_fit(env, wm, actor, replay=None):
                 out[name][key] = {"uses": 0}
                 continue
             landed = states[at, 4].numpy()
-            odds = landing_odds(env, wm, hs[at], states[at, 2], name).numpy()  # (m, O)
-            best_kl, weight = component_fit(env, wm, hs[at], states[at, 2], name)
+            post = landing_posteriors(env, wm, hs[at], states[at, 2], name)  # (m, O, S, K)
+            odds = landing_odds(wm, hs[at], post).numpy()  # (m, O)
+            best_kl, weight = component_fit(wm, hs[at], post)
             out[name][key] = {"uses": len(at), "landings": np.bincount(landed, minlength=len(truth)).tolist(),
                               "mean_odds": odds.mean(0).round(3).tolist(),
                               "p_actual": round(float(odds[np.arange(len(at)), landed].mean()), 3),
@@ -298,12 +303,6 @@ def landing_fit(env, wm, actor, replay=None):
                               "perfect_error": round(float(0.5 * np.abs(perfect - truth).sum(-1).mean()), 3),
                               "best_component_kl": best_kl, "component_weight": weight}
     return out
-
-
-def landings_tvd(said, name):
-    """TVD of the regions a teleporter's uses were said to lead to (frequencies; None: unreadable) from the truth."""
-    truth = {narrators.REGION_OF[cell]: p for cell, p in envs.TELEPORTERS[name][2]}
-    return 0.5 * sum(abs(said.get(o, 0.0) - truth.get(o, 0.0)) for o in set(said) | set(truth))
 
 
 @torch.no_grad()
@@ -522,10 +521,11 @@ def main():
                   "TVD from the truth: with thousands of plans, the model's own error more than the evaluation's "
                   "luck.", "", "| run | teleporter | truth | said | TVD |", "| --- | --- | --- | --- | --- |"]
         for r in results:
+            tvds = S.tvd_of_frequencies(r["spread"]["landings_mean"])
             for t, said in r["spread"]["landings_mean"].items():
                 lines.append(f"| {r['run_dir']} | {t} | {truth[t]} | "
-                             + ", ".join(f"{o} {p:.2f}" for o, p in said.items()) + f" | {landings_tvd(said, t):.3f} |")
-            mean = np.mean([landings_tvd(said, t) for t, said in r["spread"]["landings_mean"].items()])
+                             + ", ".join(f"{o} {p:.2f}" for o, p in said.items()) + f" | {tvds[t]:.3f} |")
+            mean = np.mean(list(tvds.values()))
             lines.append(f"| {r['run_dir']} | **mean over teleporters** | | | **{mean:.3f}** |")
     lines += ["", "One imagined step at each teleporter, from a real state in front of it (reached by a real walk, "
               f"through the blue teleporter for the others), {args.plans} prior samples: the share typical of each "
@@ -534,13 +534,13 @@ def main():
               "", "| run | teleporter | typical of an outcome (per outcome) | decoder's reading | TVD | translator's "
               "reading | TVD | plans, further evaluations: TVD |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
+        plan_tvds = S.tvd_of_frequencies(r["spread"]["landings_mean"]) if r["spread"] else {}
         for t, d in r["teleporters"].items():
             c, o = d["coherence"], d["one_step"]
-            plans = r["spread"]["landings_mean"].get(t) if r["spread"] else None
             lines.append(f"| {r['run_dir']} | {t} | {c['typical']:.3f} ("
                          + ", ".join(f"{k} {v:.3f}" for k, v in c["typical_per_outcome"].items())
                          + f") | {o['decoder']} | {o['tvd_decoder']:.3f} | {o['translator']} | "
-                         f"{o['tvd_translator']:.3f} | {'' if plans is None else f'{landings_tvd(plans, t):.3f}'} |")
+                         f"{o['tvd_translator']:.3f} | {f'{plan_tvds[t]:.3f}' if t in plan_tvds else ''} |")
     lines += ["", "Does the prior predict coin flips it has seen? At the step of real uses, filtered in context, the "
               "prior's odds over the landings (256 prior samples a state, each counted for the landing whose posterior "
               "gives it the highest log-probability, `landing_fit`): held out, 200 episodes on seeds training never "
