@@ -133,6 +133,9 @@ class Config:
     relaxed_wta: float = flag(0.0, "with --prior-components > 1: share of the dynamics term's responsibilities spread "
                               "evenly over the components, so that every component learns, not only the nearest "
                               "(relaxed winner-takes-all; 0: the tightest bound)", True)
+    prior_autoregressive: int = flag(0, "hidden units of an autoregressive prior p(z'|h) = prod_s p(z'_s|h, z'_<s), "
+                                     "which samples any joint outcome group by group (a masked MLP beside the prior "
+                                     "net; with --prior-components 1); 0: none", True)
     beta_pred: float = flag(1.0, "weight of the prediction (reconstruction, reward, continue) loss", True)
     beta_dyn: float = flag(0.5, "weight of KL(sg(post) || prior)", True)
     beta_rep: float = flag(0.1, "weight of KL(post || sg(prior))", True)
@@ -196,12 +199,16 @@ def parse_config(argv=None) -> Config:
     preset = PAPER_SCALE if given.get("scale") == "paper" else {}
     cfg = Config(**{**ENV_DEFAULTS[given.get("env", Config.env)], **preset, **given})
     for f in dataclasses.fields(Config):  # every count is positive
-        if f.type is int and f.name not in ("seed", "layout_seed", "world_seed") and getattr(cfg, f.name) <= 0:
+        if f.type is int and f.name not in ("seed", "layout_seed", "world_seed", "prior_autoregressive") \
+                and getattr(cfg, f.name) <= 0:
             parser.error(f"--{f.name.replace('_', '-')} must be positive, got {getattr(cfg, f.name)}")
     checks = [(cfg.d_model % cfg.heads == 0, f"--d-model ({cfg.d_model}) must be divisible by --heads ({cfg.heads})"),
               (cfg.max_tokens >= 3, "--max-tokens must be at least 3 (BOS, one word, EOS)"),
               (0 <= cfg.unimix < 1 and 0 <= cfg.dropout < 1, "--unimix and --dropout must lie in [0, 1)"),
               (0 <= cfg.relaxed_wta < 1, "--relaxed-wta must lie in [0, 1)"),
+              (cfg.prior_autoregressive == 0 or (cfg.prior_autoregressive > 0 and cfg.prior_components == 1
+                                                 and cfg.stoch > 1),
+               "--prior-autoregressive must be 0 or positive, with --prior-components 1 and --stoch above 1"),
               (cfg.explore_steps >= cfg.seq_len, f"--explore-steps must be at least --seq-len ({cfg.seq_len})"),
               (cfg.env == "babyai" or cfg.goal is None, "--goal is for --env babyai; the others train on their reward"),
               (cfg.env == "babyai" or cfg.seq_len <= cfg.prefill < cfg.env_steps,
@@ -409,7 +416,8 @@ class LayerNormGRU(nn.Module):
 class RSSM(nn.Module):
     """The latent state s_hat = feat = [h, z]: h (.., D) deterministic, z (.., S*K) S one-hot categoricals."""
 
-    def __init__(self, embed, actions, deter=256, stoch=16, classes=16, hidden=256, unimix=0.01, components=1):
+    def __init__(self, embed, actions, deter=256, stoch=16, classes=16, hidden=256, unimix=0.01, components=1,
+                 autoregressive=0):
         super().__init__()
         self.S, self.K, self.D, self.A, self.unimix, self.C = stoch, classes, deter, actions, unimix, components
         self.img_in = nn.Sequential(nn.Linear(stoch * classes + actions, hidden, bias=False),
@@ -417,6 +425,16 @@ class RSSM(nn.Module):
         self.gru = LayerNormGRU(hidden, deter)
         self.prior_net = mlp(deter, hidden, (components if components > 1 else 0) + components * stoch * classes)
         self.posterior_net = mlp(deter + embed, hidden, stoch * classes)
+        self.ar = autoregressive
+        if autoregressive:  # a masked MLP (MADE, Germain et al. 2015) adds to group s's prior logits what z_<s says
+            self.ar_context = nn.Sequential(nn.Linear(deter, autoregressive), nn.LayerNorm(autoregressive))
+            self.ar_in = nn.Linear(stoch * classes, autoregressive, bias=False)
+            self.ar_out = nn.Linear(autoregressive, stoch * classes, bias=False)
+            nn.init.zeros_(self.ar_out.weight)  # it starts as DreamerV3's independent groups
+            degree = torch.arange(autoregressive) % (stoch - 1)  # hidden unit j reads groups 0..degree[j]
+            group = torch.arange(stoch).repeat_interleave(classes)  # (S*K,) the group of each input and output
+            self.register_buffer("ar_in_mask", (group <= degree[:, None]).float(), persistent=False)  # (H, S*K)
+            self.register_buffer("ar_out_mask", (degree < group[:, None]).float(), persistent=False)  # (S*K, H)
 
     @staticmethod
     def feat(h, z):
@@ -430,7 +448,7 @@ class RSSM(nn.Module):
 
     def logits(self, raw):
         """1% uniform mix into the probabilities, before sampling and before the KL (DreamerV3)."""
-        probs = raw.float().unflatten(-1, (self.S, self.K)).softmax(-1)  # (..., S, K)
+        probs = raw.float().unflatten(-1, (-1, self.K)).softmax(-1)  # (..., S, K); one group: (..., 1, K)
         return torch.log((1 - self.unimix) * probs + self.unimix / self.K)  # (..., S, K)
 
     @staticmethod
@@ -447,12 +465,31 @@ class RSSM(nn.Module):
         """One recurrent step: (B, D), (B, S*K), (B, A) one-hot -> h' (B, D)."""
         return self.gru(self.img_in(torch.cat([z, action], -1)), h)
 
-    def prior(self, h):
+    def prior(self, h, z=None):
         """p(z' | h): log-weights (..., C) of its components and each one's group logits (..., C, S, K). With one
         component (DreamerV3's) the S groups are independent, so an outcome spread over several groups can be
-        sampled mixed with another ("chimeras"); with C > 1 a sample first picks a component, one coherent outcome."""
+        sampled mixed with another ("chimeras"); with C > 1 a sample first picks a component, one coherent outcome.
+
+        The autoregressive prior (``autoregressive`` > 0, one component) factorises p(z' | h) group by group,
+        prod_s p(z'_s | h, z'_<s), so any joint outcome can be sampled coherently; its logits are those of each
+        group given the earlier groups of ``z`` (..., S*K), a sample whose probability is being scored (teacher
+        forcing). KL(q || p) for a posterior q of independent groups is then sum_s E_q KL(q_s || p(. | h, z_<s)):
+        with z ~ q, the summed conditional KLs are an unbiased one-sample estimate of the whole KL."""
         weights, raw = self.components(self.prior_net(h))  # (..., C), (..., C, S*K)
+        if self.ar:
+            if z is None:
+                raise ValueError("the autoregressive prior's logits need the z whose probability they score")
+            raw = raw + self.ar_logits(h, z)[..., None, :]  # (..., 1, S*K)
         return weights, self.logits(raw)
+
+    def ar_weights(self):
+        return self.ar_in.weight * self.ar_in_mask, self.ar_out.weight * self.ar_out_mask  # (H, S*K), (S*K, H)
+
+    def ar_logits(self, h, z):
+        """The masked MLP's part of every group's prior logits, each from h and the groups before it only:
+        (..., D), (..., S*K) -> (..., S*K)."""
+        w_in, w_out = self.ar_weights()
+        return F.linear(F.silu(self.ar_context(h) + F.linear(z, w_in)), w_out)  # (..., S*K)
 
     def components(self, raw):
         """The prior net's output (..., C + C*S*K; C*S*K for one component) -> log-weights (..., C), raw group
@@ -469,7 +506,21 @@ class RSSM(nn.Module):
         if self.C > 1:
             c = categorical(weights.exp(), generator)  # (..., 1)
             raw = raw.gather(-2, c[..., None].expand(*c.shape, raw.shape[-1]))  # (..., 1, S*K)
+        if self.ar:
+            return self.sample_autoregressive(h, raw[..., 0, :], generator)
         return self.sample(self.logits(raw[..., 0, :]), generator)
+
+    def sample_autoregressive(self, h, raw, generator=None):
+        """z'_s ~ p(z'_s | h, z'_<s) for s = 0..S-1 in turn, raw (..., S*K) the prior net's logits: each group's
+        draw is added to the masked MLP's hidden units once, which then give the next group its logits."""
+        w_in, w_out = self.ar_weights()  # (H, S*K), (S*K, H)
+        hidden, groups = self.ar_context(h), []  # (..., H): what z'_<s has added so far
+        for s in range(self.S):
+            cols = slice(s * self.K, (s + 1) * self.K)
+            logits = self.logits(raw[..., cols] + F.linear(F.silu(hidden), w_out[cols]))  # (..., 1, K)
+            groups.append(self.sample(logits, generator))  # (..., K)
+            hidden = hidden + F.linear(groups[-1], w_in[:, cols])  # (..., H)
+        return torch.cat(groups, -1)  # (..., S*K)
 
     def observe_step(self, h, z, action, embed, is_first, generator=None):
         """One filtering step: (B, D), (B, S*K), (B, A), (B, E), (B,) -> h_t, z_t, posterior logits.
@@ -577,7 +628,7 @@ class WorldModel(nn.Module):
         self.feat_size = feat = cfg.deter + cfg.stoch * cfg.classes  # F, the size of s_hat = [h, z]
         self.encoder = obs_pair[0](obs_space, cfg.hidden, cfg.hidden, cfg.cnn_depth)
         self.rssm = RSSM(cfg.hidden, actions, cfg.deter, cfg.stoch, cfg.classes, cfg.hidden, cfg.unimix,
-                         cfg.prior_components)
+                         cfg.prior_components, cfg.prior_autoregressive)
         self.decoder = obs_pair[1](obs_space, feat, cfg.hidden, cfg.cnn_depth)
         self.reward = TwoHotHead(feat, cfg.hidden)  # trained only where the replay holds rewards
         self.cont = mlp(feat, cfg.hidden, 1, layers=2)  # logit of "not terminal", likewise
@@ -929,7 +980,7 @@ def world_model_loss(wm: WorldModel, batch, windows, tokens):
     """
     cfg = wm.cfg
     feat, h, post = wm.observe(batch)  # (B, T, F), (B, T, D), (B, T, S, K)        lines 11, 13
-    prior = wm.rssm.prior(h)  # (B, T, C), (B, T, C, S, K)
+    prior = wm.rssm.prior(h, feat[..., cfg.deter:].detach())  # (B, T, C), (B, T, C, S, K); z: what it scores
     dyn, rep = kl_losses(post, prior, cfg.free_bits, cfg.free_bits_dyn, cfg.free_bits_on, cfg.relaxed_wta)  # line 12
     pred = wm.decoder.nll(feat, batch["obs"]).mean()
     metrics = {}

@@ -210,6 +210,59 @@ def test_relaxed_winner_takes_all_moves_the_components_that_lose_and_still_bound
 
 # --- RSSM ------------------------------------------------------------------------------------------------
 
+def test_the_autoregressive_prior_samples_what_it_scores_and_learns_coherent_outcomes():
+    """Issue 11: p(z'|h) = prod_s p(z'_s | h, z'_<s). Its group-by-group sampling must draw each joint outcome with
+    the probability its teacher-forced logits give (all 2^3 outcomes enumerated); group s's logits must not read
+    z_>=s; the summed conditional KLs at z ~ q must average to the exact KL(q || p); and trained on two outcomes
+    spread over every group, it samples them whole where independent groups make chimeras."""
+    torch.manual_seed(0)
+    rssm = S.RSSM(6, 3, deter=8, stoch=3, classes=2, hidden=8, unimix=0.0, autoregressive=16)
+    torch.nn.init.normal_(rssm.ar_out.weight, std=2.0)
+    torch.nn.init.normal_(rssm.ar_in.weight, std=2.0)
+    h = torch.randn(1, 8)
+    every = torch.cartesian_prod(*[torch.arange(2)] * 3)  # (8, 3) every joint outcome
+    onehot = F.one_hot(every, 2).float().flatten(-2)  # (8, 6)
+    with torch.no_grad():
+        _, logits = rssm.prior(h.expand(8, -1), onehot)  # (8, 1, 3, 2) each group given the groups before it
+        p = logits[:, 0].log_softmax(-1).gather(-1, every[..., None]).sum((-2, -1)).exp()  # (8,) p(outcome)
+        drawn = rssm.sample_prior(h.expand(40_000, -1)).unflatten(-1, (3, 2)).argmax(-1)  # (40000, 3)
+    freq = (drawn[:, None] == every).all(-1).float().mean(0)  # (8,)
+    assert p.sum().item() == pytest.approx(1.0, abs=1e-5)
+    assert freq.tolist() == pytest.approx(p.tolist(), abs=0.01)
+    assert (p.max() - p.min()).item() > 0.1  # the groups are not independent here: the test can tell
+    z = onehot[:1].clone().requires_grad_()
+    _, logits = rssm.prior(h, z)
+    for s in range(3):  # group s's logits read z_<s only
+        grad, = torch.autograd.grad(logits[0, 0, s].sum(), z, retain_graph=True)
+        assert grad[0, 2 * s:].abs().sum() == 0 and (s == 0 or grad[0, :2 * s].abs().sum() > 0)
+    post = torch.randn(3, 2).log_softmax(-1)  # q: independent groups
+    q = post.expand(8, -1, -1).gather(-1, every[..., None]).sum((-2, -1)).exp()  # (8,)
+    exact = (q * (q.log() - p.log())).sum()
+    with torch.no_grad():
+        estimate = S.kl_categorical(post, rssm.prior(h.expand(8, -1), onehot)[1][:, 0])  # (8,) at each z_<s
+    assert (q * estimate).sum().item() == pytest.approx(exact.item(), abs=1e-5)
+
+    outcomes = torch.tensor([[0, 1, 2, 0], [2, 2, 1, 1]])  # two landings that differ in all 4 groups
+    for autoregressive in (16, 0):
+        torch.manual_seed(0)
+        rssm = S.RSSM(6, 3, deter=8, stoch=4, classes=3, hidden=8, unimix=0.0, autoregressive=autoregressive)
+        opt = torch.optim.Adam(rssm.parameters(), lr=0.03)
+        h = torch.zeros(64, 8)
+        for _ in range(300):
+            z = F.one_hot(outcomes.repeat(32, 1), 3).float()  # (64, 4, 3) the posterior samples, half each
+            post = torch.log(0.998 * z + 0.002 / 3)  # a sharp posterior at that landing
+            dyn, _ = S.kl_losses(post[:, None], tuple(x[:, None] for x in rssm.prior(h, z.flatten(-2))), 0.0)
+            opt.zero_grad(), dyn.backward(), opt.step()
+        with torch.no_grad():
+            drawn = rssm.sample_prior(torch.zeros(4000, 8)).unflatten(-1, (4, 3)).argmax(-1)
+        coherent = (drawn[:, None] == outcomes).all(-1)  # (4000, 2)
+        if autoregressive:
+            assert coherent.any(-1).float().mean() > 0.95
+            assert coherent.float().mean(0).tolist() == pytest.approx([0.5, 0.5], abs=0.05)
+        else:
+            assert coherent.any(-1).float().mean() < 0.2  # chimeras: 2 * (1/2)^4 = 1/8
+
+
 def test_is_first_resets_h_z_and_previous_action():
     torch.manual_seed(0)
     cfg = tiny_config()
