@@ -526,6 +526,27 @@ def test_detached_translator_sends_no_gradient_into_the_rssm():
         assert (grad is None or grad.abs().sum() == 0) == detach
 
 
+def test_the_world_model_loss_trains_an_autoregressive_prior_at_the_posterior_sample():
+    rng = np.random.default_rng(0)
+    wm, cfg = tiny_world_model("babyai", "--prior-autoregressive", "8", "--free-bits", "0")  # 1 nat would clip it
+    batch, windows, tokens = world_model_batch(wm, cfg, babyai_replay(100, rng), rng)
+    _, metrics, feat = S.world_model_loss(wm, batch, windows, tokens)
+    h, z = wm.rssm.split(feat)
+    assert torch.equal(wm.rssm.prior(h, z)[1], wm.rssm.prior(h, z.roll(1, 0))[1])  # it starts as independent groups
+    metrics["loss/dyn"].backward()
+    assert wm.rssm.ar_out.weight.grad.abs().sum() > 0  # ... and the dynamics term trains the groups' couplings
+    torch.optim.Adam(wm.rssm.parameters(), lr=1e-2).step()
+    torch.manual_seed(1)
+    _, metrics, feat = S.world_model_loss(wm, batch, windows, tokens)
+    torch.manual_seed(1)
+    _, h, post = wm.observe(batch)  # the same draws: z is feat's
+    z = wm.rssm.split(feat)[1]
+    at_sample, elsewhere = (S.kl_losses(post, wm.rssm.prior(h, x), 0.0)[0].item() for x in (z, z.roll(1, 0)))
+    assert metrics["loss/dyn"].item() == pytest.approx(at_sample, rel=1e-5) and at_sample != pytest.approx(elsewhere)
+    with pytest.raises(ValueError, match="need the z"):
+        wm.rssm.prior(h)
+
+
 def test_mixed_precision_computes_products_in_bfloat16_and_distributions_in_float32():
     rng = np.random.default_rng(0)
     wm, cfg = tiny_world_model("babyai", "--precision", "bf16")
@@ -593,6 +614,7 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
 @pytest.mark.parametrize("args", [["--env", "atari"], ["--updates", "0"], ["--d-model", "30", "--heads", "4"],
                                   ["--explore-steps", "abc"], ["--env", "teleport", "--goal", "go to the blue ball"],
                                   ["--env", "teleport", "--tvd-plans", "0"],
+                                  ["--env", "teleport", "--prior-autoregressive", "64"],  # its prior is a mixture
                                   ["--env", "teleport", "--env-steps", "1000", "--prefill", "2000"],
                                   ["--world-model", "test_somniloquy.py"]])
 def test_bad_input_exits_2_without_traceback_or_files(tmp_path, args):

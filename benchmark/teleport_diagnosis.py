@@ -145,6 +145,25 @@ def tvd(counts, names):
     return 0.5 * sum(abs(counts.get(o, 0) / total - (1 / len(names) if o in names else 0.0)) for o in outcomes)
 
 
+def group_marginals(wm, h, samples=64):
+    """Each latent group's marginal under the prior p(z' | h) at states h (n, D): (n, S, K). A mixture's is its
+    components' groups weighted; an autoregressive prior's, whose groups hang on the groups drawn before them, is
+    counted over ``samples`` draws."""
+    if wm.rssm.ar:
+        z = wm.rssm.sample_prior(h.repeat_interleave(samples, 0))  # (n*m, S*K) one-hot
+        return z.unflatten(0, (len(h), samples)).mean(1).unflatten(-1, (wm.rssm.S, wm.rssm.K))
+    weights, logits = wm.rssm.prior(h)  # (n, C), (n, C, S, K)
+    return (weights.exp()[..., None, None] * logits.softmax(-1)).sum(1)  # (n, S, K)
+
+
+def prior_at(wm, h, modes):
+    """The prior's log-weights (n, C) and, for each outcome o, its group logits scored at that outcome's modes
+    (n, O, S) (teacher-forced where the prior is autoregressive; a mixture's do not depend on them): (n, C, O, S, K)."""
+    K = wm.rssm.K
+    per = [wm.rssm.prior(h, torch.nn.functional.one_hot(modes[:, o], K).float().flatten(-2)) for o in range(modes.shape[1])]
+    return per[0][0], torch.stack([logits for _, logits in per], 2)
+
+
 @torch.no_grad()
 def one_step_landing(env, wm, views, cfg, plans, name="blue"):
     """The prior's own landing, one step from a real state: posterior in front of teleporter ``name`` facing it,
@@ -160,9 +179,8 @@ def one_step_landing(env, wm, views, cfg, plans, name="blue"):
     z0 = wm.rssm.sample(f.post.expand(plans, -1, -1))  # (n, S*K)
     forward = torch.nn.functional.one_hot(torch.full((plans,), 2), wm.actions).float()  # (n, A)
     h = wm.rssm.step(f.h.expand(plans, -1), z0, forward)  # (n, D)
-    weights, logits = wm.rssm.prior(h)  # (n, C), (n, C, S, K)
-    probs = (weights.exp()[..., None, None] * logits.softmax(-1)).sum(1)  # (n, S, K): each group's marginal
-    entropy = -(probs * probs.log()).sum(-1).mean(0)  # (S,)
+    probs = group_marginals(wm, h)  # (n, S, K)
+    entropy = -(probs * probs.clamp(min=1e-12).log()).sum(-1).mean(0)  # (S,)
     landing = torch.cat([h, wm.rssm.sample_prior(h)], -1)[:, None]  # (n, 1, F)
     nll = view_nll(wm, landing, candidates)[:, 0]  # (n, 4)
     decoder = collections.Counter(list(candidates)[i] for i in nll.argmin(-1).tolist())
@@ -226,9 +244,10 @@ def component_fit(wm, h, post):
     (n, O, S, K): for each landing o, the KL from its posterior q_o to the component that fits it best,
     min_c KL(q_o || p_c) (nats: ~1 where a component is that landing, ~10 where every component is a mix of
     landings), and the prior weight of the components that fit o better than any other landing. Returns two lists
-    over the landings, means over the states."""
-    weights, logits = wm.rssm.prior(h)  # (n, C), (n, C, S, K)
-    kl = S.kl_categorical(post[:, None], logits[:, :, None])  # (n, C, O)
+    over the landings, means over the states. An autoregressive prior is one component, scored at each landing's own
+    modes: about -log p(o | h) where it samples o whole, its weight 1 on the landing it fits best."""
+    weights, logits = prior_at(wm, h, post.argmax(-1))  # (n, C), (n, C, O, S, K)
+    kl = S.kl_categorical(post[:, None], logits)  # (n, C, O)
     served = torch.nn.functional.one_hot(kl.argmin(-1), post.shape[1]).float()  # (n, C, O)
     return (kl.min(1).values.mean(0).round(decimals=2).tolist(),
             (weights.exp()[..., None] * served).sum(1).mean(0).round(decimals=3).tolist())
@@ -401,11 +420,11 @@ def coherence(wm, f, action, outcome_views, plans):
     post = torch.stack([wm.rssm.logits(wm.rssm.posterior_net(torch.cat([h, embed_view(wm, v, n)], -1)))
                         for v in outcome_views.values()], 1)  # (n, O, S, K) O outcomes' posterior log-probs
     modes = post.argmax(-1)  # (n, O, S)
-    weights, logits = wm.rssm.prior(h)  # (n, C), (n, C, S, K)
+    weights, logits = prior_at(wm, h, modes)  # (n, C), (n, C, O, S, K)
     sample = wm.rssm.sample_prior(h).unflatten(-1, (S, K)).argmax(-1)  # (n, S)
     coherent = (sample[:, None] == modes).all(-1)  # (n, O)
-    index = modes.transpose(1, 2)[:, None].expand(-1, logits.shape[1], -1, -1)  # (n, C, S, O)
-    per_component = logits.log_softmax(-1).gather(-1, index).sum(2)  # (n, C, O): log prod_g p_cg(mode_g)
+    index = modes[:, None, :, :, None].expand(-1, logits.shape[1], -1, -1, -1)  # (n, C, O, S, 1)
+    per_component = logits.log_softmax(-1).gather(-1, index).sum((-2, -1))  # (n, C, O): log prod_g p_cg(mode_g)
     joint = torch.logsumexp(weights[..., None] + per_component, 1).exp()  # (n, O): the mixture's mass on each mode
     marginal = torch.nn.functional.one_hot(modes, K).float().mean(1)  # (n, S, K): the right marginals, equal weights
     same = (modes[:, :, None] == modes[:, None]).all(-1)  # (n, O, O): outcomes whose modes coincide
