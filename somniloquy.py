@@ -21,7 +21,7 @@ A run killed part-way goes on from its last checkpoint when started again with t
 Shape letters in comments (one meaning each):
     B batch of sequences   T steps of a replayed chunk   L steps of an imagined rollout   A actions
     S stochastic groups    K classes per group   D deter (size of h)   F feat = D + S*K   E embedding
-    C components of the prior (1 unless --prior-components)
+    C components of the prior (1 unless --prior-components)   H hidden units of --prior-autoregressive
     W translation windows  M latent steps of a window   N tokens of a sentence   V vocabulary
     d translator width     nh attention heads    R, P decoding grid: P sentences for each of R latent rows
 
