@@ -159,8 +159,11 @@ def group_marginals(wm, h, samples=64):
 def prior_at(wm, h, modes):
     """The prior's log-weights (n, C) and, for each outcome o, its group logits scored at that outcome's modes
     (n, O, S) (teacher-forced where the prior is autoregressive; a mixture's do not depend on them): (n, C, O, S, K)."""
-    K = wm.rssm.K
-    per = [wm.rssm.prior(h, torch.nn.functional.one_hot(modes[:, o], K).float().flatten(-2)) for o in range(modes.shape[1])]
+    O = modes.shape[1]
+    if not wm.rssm.ar:  # one pass serves every outcome
+        weights, logits = wm.rssm.prior(h)  # (n, C), (n, C, S, K)
+        return weights, logits[:, :, None].expand(-1, -1, O, -1, -1)
+    per = [wm.rssm.prior(h, torch.nn.functional.one_hot(modes[:, o], wm.rssm.K).float().flatten(-2)) for o in range(O)]
     return per[0][0], torch.stack([logits for _, logits in per], 2)
 
 
