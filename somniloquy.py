@@ -135,7 +135,7 @@ class Config:
                               "(relaxed winner-takes-all; 0: the tightest bound)", True)
     prior_autoregressive: int = flag(0, "hidden units of an autoregressive prior p(z'|h) = prod_s p(z'_s|h, z'_<s), "
                                      "which samples any joint outcome group by group (a masked MLP beside the prior "
-                                     "net; with --prior-components 1); 0: none", True)
+                                     "net; in place of a mixture: --prior-components 1 unless given); 0: none", True)
     beta_pred: float = flag(1.0, "weight of the prediction (reconstruction, reward, continue) loss", True)
     beta_dyn: float = flag(0.5, "weight of KL(sg(post) || prior)", True)
     beta_rep: float = flag(0.1, "weight of KL(post || sg(prior))", True)
@@ -197,7 +197,10 @@ def parse_config(argv=None) -> Config:
         parser.add_argument(name, default=None, help=f"{f.metadata['help']} (default: {shown})", **kw)
     given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}  # None: not given
     preset = PAPER_SCALE if given.get("scale") == "paper" else {}
-    cfg = Config(**{**ENV_DEFAULTS[given.get("env", Config.env)], **preset, **given})
+    env_defaults = dict(ENV_DEFAULTS[given.get("env", Config.env)])
+    if given.get("prior_autoregressive"):  # an autoregressive prior replaces the teleporter's mixture
+        env_defaults.pop("prior_components", None)
+    cfg = Config(**{**env_defaults, **preset, **given})
     for f in dataclasses.fields(Config):  # every count is positive
         if f.type is int and f.name not in ("seed", "layout_seed", "world_seed", "prior_autoregressive") \
                 and getattr(cfg, f.name) <= 0:

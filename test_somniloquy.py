@@ -3,9 +3,12 @@
 Run: python -m pytest -q
 """
 
+import contextlib
 import copy
+import io
 import json
 import os
+import signal
 import subprocess
 import sys
 import types
@@ -576,6 +579,23 @@ def run_cli(*args, cwd):
                           capture_output=True, text=True, timeout=120)
 
 
+def run_main(*args, cwd):
+    """``run_cli`` inside this process, for refusals: a fresh interpreter costs ~4 s (torch, and the dynamo that
+    Adam imports), the refusal itself milliseconds. An exception that would print a traceback fails the test."""
+    out, err, here, sigterm = io.StringIO(), io.StringIO(), os.getcwd(), signal.getsignal(signal.SIGTERM)
+    try:
+        os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = S.main(list(args))
+            except SystemExit as e:  # argparse's refusals
+                code = e.code
+    finally:
+        os.chdir(here)
+        signal.signal(signal.SIGTERM, sigterm)
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
+
+
 def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
     run_dir = str(tmp_path / "run")
     first = run_cli(*TINY, "--run-dir", run_dir, cwd=tmp_path)
@@ -614,12 +634,11 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
 @pytest.mark.parametrize("args", [["--env", "atari"], ["--updates", "0"], ["--d-model", "30", "--heads", "4"],
                                   ["--explore-steps", "abc"], ["--env", "teleport", "--goal", "go to the blue ball"],
                                   ["--env", "teleport", "--tvd-plans", "0"],
-                                  ["--env", "teleport", "--prior-autoregressive", "64"],  # its prior is a mixture
+                                  ["--env", "teleport", "--prior-autoregressive", "64", "--prior-components", "4"],
                                   ["--env", "teleport", "--env-steps", "1000", "--prefill", "2000"],
-                                  ["--world-model", "test_somniloquy.py"]])
+                                  ["--world-model", os.path.abspath(__file__)]])  # a file that is no checkpoint
 def test_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
-    args = [os.path.abspath(a) if a.endswith(".py") else a for a in args]  # a file that is no checkpoint
-    result = run_cli(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
+    result = run_main(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr and "error" in result.stderr
     assert not os.path.exists(tmp_path / "run")
 
@@ -749,7 +768,7 @@ def test_return_scale_statistics_move():
 
 @pytest.mark.parametrize("goal", ["go to the blue dragon", "fetch the blue ball", "go to the grey ball", "", "  ", "?"])
 def test_goal_the_narrator_cannot_say_is_refused_at_once(tmp_path, goal):
-    result = run_cli("--goal", goal, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
+    result = run_main("--goal", goal, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "go to the blue ball" in result.stderr  # it lists the goals this layout offers
     assert len(result.stderr.strip().splitlines()) == 1
@@ -1021,7 +1040,7 @@ def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoint
     assert babyai.returncode == 0, babyai.stderr
     for args in (["--env", "teleport", "--world-model", str(tmp_path / "bb" / "world_model.pt")],
                  ["--world-model", os.path.join(run_dir, "somniloquy.pt"), "--goal", "go to the blue ball"]):
-        refused = run_cli(*TINY, *args, cwd=tmp_path)
+        refused = run_main(*TINY, *args, cwd=tmp_path)
         assert refused.returncode == 2 and "--env" in refused.stderr and "Traceback" not in refused.stderr
 
 
@@ -1212,7 +1231,7 @@ def run_until_checkpoint_then_kill(args, run_dir, cwd):
 
 
 def test_killed_runs_go_on_from_their_last_checkpoint(tmp_path, teleport_run):
-    babyai = [*TINY, "--updates", "200", "--checkpoint-every", "5", "--log-every", "5"]
+    babyai = [*TINY, "--updates", "80", "--checkpoint-every", "5", "--log-every", "5"]  # seconds left to stop it
     assert run_cli(*babyai, "--run-dir", str(tmp_path / "bb-whole"), cwd=tmp_path).returncode == 0
     for name, args, whole, metrics in (("bb", babyai, str(tmp_path / "bb-whole"), "wm_metrics.jsonl"),
                                        ("tp", [*TINY, *TINY_TELEPORT], teleport_run[0], "metrics.jsonl")):
@@ -1231,6 +1250,12 @@ def test_killed_runs_go_on_from_their_last_checkpoint(tmp_path, teleport_run):
 def test_one_horizon_flag_with_a_default_per_environment():
     assert S.parse_config([]).horizon == 31 and S.parse_config(["--env", "teleport"]).horizon == 15
     assert S.parse_config(["--env", "teleport", "--horizon", "7"]).horizon == 7
+
+
+def test_an_autoregressive_prior_takes_the_place_of_the_teleporters_mixture():
+    assert S.parse_config(["--env", "teleport"]).prior_components == 4
+    ar = S.parse_config(["--env", "teleport", "--prior-autoregressive", "64"])
+    assert (ar.prior_components, ar.prior_autoregressive, ar.horizon) == (1, 64, 15)  # the other defaults stay
 
 
 def test_imagination_with_given_actions_follows_them_in_order():
@@ -1273,7 +1298,7 @@ def test_retrain_gives_up_an_interrupted_run_with_other_settings(tmp_path):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     torch.save({"settings": {"env": "babyai", "deter": 999}}, run_dir / "resume.pt")
-    refused = run_cli(*TINY, "--run-dir", str(run_dir), cwd=tmp_path)
+    refused = run_main(*TINY, "--run-dir", str(run_dir), cwd=tmp_path)
     assert refused.returncode == 2 and "--deter 999" in refused.stderr and "Traceback" not in refused.stderr
     (run_dir / "world_model.pt").write_bytes(b"a finished model")
     cfg = tiny_config("--retrain", "--run-dir", str(run_dir))
@@ -1503,7 +1528,7 @@ def test_crafter_smoke_run_trains_online_scores_plans_and_refuses(tmp_path):
     assert again.returncode == 0 and "reusing the trained run" in again.stdout, again.stderr
     for args in (["--env", "teleport", "--world-model", os.path.join(run_dir, "somniloquy.pt")],
                  [*TINY_CRAFTER, "--world-seed", "1", "--world-model", os.path.join(run_dir, "somniloquy.pt")]):
-        refused = run_cli(*TINY, *args, cwd=tmp_path)
+        refused = run_main(*TINY, *args, cwd=tmp_path)
         assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
 
 
@@ -1521,7 +1546,7 @@ def test_an_evaluation_draws_nothing_from_the_training_runs_random_stream(tmp_pa
 @pytest.mark.parametrize("args", [["--env", "minecraft"], ["--env", "crafter", "--world-seed", "one"],
                                   ["--env", "crafter", "--world-seed", "1.5"]])
 def test_crafter_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
-    result = run_cli(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
+    result = run_main(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr and "error" in result.stderr
     assert not os.path.exists(tmp_path / "run")
 
