@@ -580,8 +580,9 @@ def run_cli(*args, cwd):
 
 
 def run_main(*args, cwd):
-    """``run_cli`` inside this process, for refusals: a fresh interpreter costs ~4 s (torch, and the dynamo that
-    Adam imports), the refusal itself milliseconds. An exception that would print a traceback fails the test."""
+    """``run_cli`` inside this process: a fresh interpreter costs ~4 s (torch, and the dynamo that Adam imports), a
+    refusal milliseconds and a tiny run seconds. Each environment's first run, the killed runs and one of two runs
+    that must agree stay real processes. An exception that would print a traceback fails the test."""
     out, err, here, sigterm = io.StringIO(), io.StringIO(), os.getcwd(), signal.getsignal(signal.SIGTERM)
     try:
         os.chdir(cwd)
@@ -610,9 +611,9 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
         assert 0 < len(report[kind]["exact_match_by_length"]) <= 4
         assert set(report[kind]["exact_match_by_length"]) <= {"1-8", "9-16", "17-24", "25-32"}
         assert all(e["translation"] != e["narration"] and 1 <= e["length"] <= 32 for e in report[kind]["errors"])
-    again = run_cli(*TINY, "--run-dir", run_dir, cwd=tmp_path)
+    again = run_main(*TINY, "--run-dir", run_dir, cwd=tmp_path)
     assert again.returncode == 0 and "reusing the world model" in again.stdout
-    goal = run_cli(*TINY, *TINY_POLICY, "--goal", "go to the blue ball", "--run-dir", run_dir, cwd=tmp_path)
+    goal = run_main(*TINY, *TINY_POLICY, "--goal", "go to the blue ball", "--run-dir", run_dir, cwd=tmp_path)
     assert goal.returncode == 0, goal.stderr
     assert "reusing the world model" in goal.stdout and "said before acting" in goal.stdout
     assert goal.stdout.strip().splitlines()[-1].startswith("real success ")
@@ -621,12 +622,12 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
         assert os.path.exists(os.path.join(policy_dir, name))
     rows = [json.loads(line) for line in open(os.path.join(policy_dir, "policy_metrics.jsonl"))]
     assert [r["update"] for r in rows] == [1, 2] and all("real_success" in r for r in rows)
-    explicit = run_cli(*TINY_POLICY, "--goal", "go to the red key", "--reward", "naive",
-                       "--world-model", os.path.join(run_dir, "world_model.pt"), cwd=tmp_path)
+    explicit = run_main(*TINY_POLICY, "--goal", "go to the red key", "--reward", "naive",
+                        "--world-model", os.path.join(run_dir, "world_model.pt"), cwd=tmp_path)
     assert explicit.returncode == 0, explicit.stderr
     assert os.path.exists(os.path.join(run_dir, "policy-go_to_the_red_key-naive", "report.json"))
     before = sorted(os.listdir(run_dir))
-    other = run_cli(*TINY, "--deter", "48", "--run-dir", run_dir, cwd=tmp_path)
+    other = run_main(*TINY, "--deter", "48", "--run-dir", run_dir, cwd=tmp_path)
     assert other.returncode == 2 and "--deter 32" in other.stderr and "Traceback" not in other.stderr
     assert sorted(os.listdir(run_dir)) == before
 
@@ -1034,9 +1035,9 @@ def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoint
     assert [r["env_steps"] for r in evals] == [300, 600]
     assert [r["updates"] for r in train] == [10, 20, 30, 40, 50]  # (600 - 200) / 8 updates, one line per 10
     assert all(0 <= r["return"] <= 1 for r in evals)
-    again = run_cli(*TINY, *TINY_TELEPORT, "--run-dir", run_dir, cwd=tmp_path)
+    again = run_main(*TINY, *TINY_TELEPORT, "--run-dir", run_dir, cwd=tmp_path)
     assert again.returncode == 0 and "reusing the trained run" in again.stdout, again.stderr
-    babyai = run_cli(*TINY, "--run-dir", str(tmp_path / "bb"), cwd=tmp_path)
+    babyai = run_main(*TINY, "--run-dir", str(tmp_path / "bb"), cwd=tmp_path)
     assert babyai.returncode == 0, babyai.stderr
     for args in (["--env", "teleport", "--world-model", str(tmp_path / "bb" / "world_model.pt")],
                  ["--world-model", os.path.join(run_dir, "somniloquy.pt"), "--goal", "go to the blue ball"]):
@@ -1172,21 +1173,21 @@ def metric_rows(path, drop=("time_s",)):
 
 def test_two_tiny_runs_with_one_seed_write_identical_metrics(tmp_path, teleport_run):
     babyai = [*TINY, *TINY_POLICY, "--goal", "go to the blue ball"]
-    for run in ("a", "b"):
-        result = run_cli(*babyai, "--run-dir", str(tmp_path / run), cwd=tmp_path)
+    for run, launch in (("a", run_cli), ("b", run_main)):  # two processes: nothing may depend on memory addresses
+        result = launch(*babyai, "--run-dir", str(tmp_path / run), cwd=tmp_path)
         assert result.returncode == 0, result.stderr
     for f in ("wm_metrics.jsonl", "policy-go_to_the_blue_ball-translation/policy_metrics.jsonl"):
         a, b = metric_rows(tmp_path / "a" / f), metric_rows(tmp_path / "b" / f)
         assert a == b and len(a) >= 2, f
-    again = run_cli(*TINY, *TINY_TELEPORT, "--run-dir", str(tmp_path / "tp"), cwd=tmp_path)
+    again = run_main(*TINY, *TINY_TELEPORT, "--run-dir", str(tmp_path / "tp"), cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     a, b = (metric_rows(os.path.join(d, "metrics.jsonl")) for d in (teleport_run[0], tmp_path / "tp"))
     assert a == b and len(a) == 7  # 5 training lines, 2 evaluations: the teleports are seeded too
 
 
 def test_evaluation_settings_leave_the_training_run_untouched(tmp_path, teleport_run):
-    result = run_cli(*TINY, *TINY_TELEPORT, "--tvd-plans", "7", "--eval-steps", "200", "--eval-episodes", "1",
-                     "--run-dir", str(tmp_path / "tp"), cwd=tmp_path)
+    result = run_main(*TINY, *TINY_TELEPORT, "--tvd-plans", "7", "--eval-steps", "200", "--eval-episodes", "1",
+                      "--run-dir", str(tmp_path / "tp"), cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     a, b = ([r for r in metric_rows(os.path.join(d, "metrics.jsonl")) if "loss/trans" in r]
             for d in (teleport_run[0], tmp_path / "tp"))
@@ -1232,12 +1233,12 @@ def run_until_checkpoint_then_kill(args, run_dir, cwd):
 
 def test_killed_runs_go_on_from_their_last_checkpoint(tmp_path, teleport_run):
     babyai = [*TINY, "--updates", "80", "--checkpoint-every", "5", "--log-every", "5"]  # seconds left to stop it
-    assert run_cli(*babyai, "--run-dir", str(tmp_path / "bb-whole"), cwd=tmp_path).returncode == 0
+    assert run_main(*babyai, "--run-dir", str(tmp_path / "bb-whole"), cwd=tmp_path).returncode == 0
     for name, args, whole, metrics in (("bb", babyai, str(tmp_path / "bb-whole"), "wm_metrics.jsonl"),
                                        ("tp", [*TINY, *TINY_TELEPORT], teleport_run[0], "metrics.jsonl")):
         killed = str(tmp_path / f"{name}-killed")
         run_until_checkpoint_then_kill(args, killed, tmp_path)
-        again = run_cli(*args, "--run-dir", killed, cwd=tmp_path)
+        again = run_main(*args, "--run-dir", killed, cwd=tmp_path)
         assert again.returncode == 0 and "going on from" in again.stdout, again.stderr
         assert not os.path.exists(os.path.join(killed, "resume.pt"))  # a finished run leaves no resume state
         a, b = metric_rows(os.path.join(whole, metrics)), metric_rows(os.path.join(killed, metrics))
@@ -1304,7 +1305,7 @@ def test_retrain_gives_up_an_interrupted_run_with_other_settings(tmp_path):
     cfg = tiny_config("--retrain", "--run-dir", str(run_dir))
     assert S.find_run(cfg, str(run_dir), "world_model.pt", S.WORLD_MODEL_KEYS) == ("fresh", None)
     assert not (run_dir / "resume.pt").exists()  # given up at once, not at the first checkpoint
-    fresh = run_cli(*TINY, "--retrain", "--run-dir", str(run_dir), cwd=tmp_path)
+    fresh = run_main(*TINY, "--retrain", "--run-dir", str(run_dir), cwd=tmp_path)
     assert fresh.returncode == 0 and "going on" not in fresh.stdout, fresh.stderr
     assert not (run_dir / "resume.pt").exists() and (run_dir / "world_model.pt").exists()
 
@@ -1524,7 +1525,7 @@ def test_crafter_smoke_run_trains_online_scores_plans_and_refuses(tmp_path):
         assert os.path.exists(os.path.join(run_dir, name)), name
     evals = [r for r in map(json.loads, open(os.path.join(run_dir, "metrics.jsonl"))) if "plan_bleu4" in r]
     assert [r["env_steps"] for r in evals] == [400] and 0 <= evals[0]["constant_bleu4"] <= 1
-    again = run_cli(*TINY, *TINY_CRAFTER, "--run-dir", run_dir, cwd=tmp_path)
+    again = run_main(*TINY, *TINY_CRAFTER, "--run-dir", run_dir, cwd=tmp_path)
     assert again.returncode == 0 and "reusing the trained run" in again.stdout, again.stderr
     for args in (["--env", "teleport", "--world-model", os.path.join(run_dir, "somniloquy.pt")],
                  [*TINY_CRAFTER, "--world-seed", "1", "--world-model", os.path.join(run_dir, "somniloquy.pt")]):
