@@ -115,6 +115,8 @@ class Config:
     # data (Section 6.1.2: 50K steps of a uniform random policy, no reward, no termination)
     explore_steps: int = flag(50_000, "babyai: env steps of uniform-random exploration to train on", True)
     eval_windows: int = flag(2000, "babyai: held-out windows the translation report is measured on")
+    heldout_episodes: int = flag(64, "babyai: episodes of random play (of the layout's step limit) the held-out "
+                                 "windows are drawn from")
     # world model (DreamerV3)
     deter: int = flag(256, "size of the deterministic state h", True)
     stoch: int = flag(16, "number of categorical latent groups S in z", True)
@@ -1779,7 +1781,8 @@ def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
     """How well the reward-free world model translates held-out windows (measured once, kept in the checkpoint)."""
     if "report" not in ckpt:
         env, heldout_rng = spec.make(cfg), np.random.default_rng(cfg.seed + 10_000)  # other actions than training's
-        episodes = [ep for ep in explore(env, 64 * 64, heldout_rng, rewarded=False, desc="held-out")
+        episodes = [ep for ep in explore(env, cfg.heldout_episodes * env.max_steps, heldout_rng, rewarded=False,
+                                         desc="held-out")
                     if len(ep["is_first"]) == env.max_steps + 1]
         heldout = {k: np.stack([ep[k] for ep in episodes]) for k in episodes[0]}  # (B, T, ...)
         ckpt["report"] = {**evaluate_translation(wm, heldout, spec.narrate, cfg, heldout_rng), **ckpt["timing"]}

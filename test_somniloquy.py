@@ -24,8 +24,8 @@ import somniloquy as S
 from narrators import BABYAI_VOCAB, BOS, EOS, PAD, narrate_babyai
 
 TINY = ["--explore-steps", "400", "--updates", "4", "--log-every", "2", "--eval-windows", "16",
-        "--deter", "32", "--stoch", "4", "--classes", "4", "--hidden", "32", "--d-model", "32",
-        "--heads", "2", "--enc-layers", "1", "--dec-layers", "1", "--ff", "32", "--batch", "4",
+        "--heldout-episodes", "2", "--deter", "32", "--stoch", "4", "--classes", "4", "--hidden", "32",
+        "--d-model", "32", "--heads", "2", "--enc-layers", "1", "--dec-layers", "1", "--ff", "32", "--batch", "4",
         "--seq-len", "16", "--max-tokens", "24"]
 TINY_POLICY = ["--policy-updates", "2", "--eval-every", "1", "--eval-episodes", "2", "--imag-batch", "4",
                "--horizon", "6"]
