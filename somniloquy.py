@@ -135,6 +135,10 @@ class Config:
     relaxed_wta: float = flag(0.0, "with --prior-components > 1: share of the dynamics term's responsibilities spread "
                               "evenly over the components, so that every component learns, not only the nearest "
                               "(relaxed winner-takes-all; 0: the tightest bound)", True)
+    nonsaturating_prior: bool = flag(False, "the prior's logits and weights learn by the gradient of their raw "
+                                     "log-softmax, not of the 1%%-mixed probabilities, which vanishes on a class the "
+                                     "prior gives ~0 (a mixture's component then never moves there); values unchanged",
+                                     True)
     prior_autoregressive: int = flag(0, "hidden units of an autoregressive prior p(z'|h) = prod_s p(z'_s|h, z'_<s), "
                                      "which samples any joint outcome group by group (a masked MLP beside the prior "
                                      "net; in place of a mixture: --prior-components 1 unless given); 0: none", True)
@@ -422,9 +426,10 @@ class RSSM(nn.Module):
     """The latent state s_hat = feat = [h, z]: h (.., D) deterministic, z (.., S*K) S one-hot categoricals."""
 
     def __init__(self, embed, actions, deter=256, stoch=16, classes=16, hidden=256, unimix=0.01, components=1,
-                 autoregressive=0):
+                 autoregressive=0, nonsaturating=False):
         super().__init__()
         self.S, self.K, self.D, self.A, self.unimix, self.C = stoch, classes, deter, actions, unimix, components
+        self.nonsaturating = nonsaturating
         self.img_in = nn.Sequential(nn.Linear(stoch * classes + actions, hidden, bias=False),
                                     nn.LayerNorm(hidden), nn.SiLU())
         self.gru = LayerNormGRU(hidden, deter)
@@ -451,10 +456,21 @@ class RSSM(nn.Module):
     def initial(self, batch, device):
         return torch.zeros(batch, self.D, device=device), torch.zeros(batch, self.S * self.K, device=device)
 
-    def logits(self, raw):
+    def logits(self, raw, nonsaturating=False):
         """1% uniform mix into the probabilities, before sampling and before the KL (DreamerV3)."""
-        probs = raw.float().unflatten(-1, (-1, self.K)).softmax(-1)  # (..., S, K); one group: (..., 1, K)
-        return torch.log((1 - self.unimix) * probs + self.unimix / self.K)  # (..., S, K)
+        return self.mix_uniform(raw.float().unflatten(-1, (-1, self.K)), nonsaturating)  # (..., S, K) or (..., 1, K)
+
+    def mix_uniform(self, raw, nonsaturating=False):
+        """log((1 - u) softmax(raw) + u / n) over the last axis of n classes. Its gradient on a class is ~ p n / u
+        times the raw log-softmax's where p -> 0: a prior that gives ~0 to the class a posterior chose stops
+        learning there, at 0.99 log(0.99 n / u) = 7.3 nats a group (n = 16), as far as the teleporter's collapsed
+        components sit from the landing they miss (issue 11). ``nonsaturating``: the same value, the raw
+        log-softmax's gradient (straight-through), which never vanishes."""
+        mixed = torch.log((1 - self.unimix) * raw.softmax(-1) + self.unimix / raw.shape[-1])  # (..., n)
+        if not (nonsaturating and torch.is_grad_enabled()):
+            return mixed
+        plain = raw.log_softmax(-1)  # (..., n)
+        return mixed.detach() + plain - plain.detach()
 
     @staticmethod
     def sample(logits, generator=None):
@@ -480,12 +496,12 @@ class RSSM(nn.Module):
         group given the earlier groups of ``z`` (..., S*K), a sample whose probability is being scored (teacher
         forcing). KL(q || p) for a posterior q of independent groups is then sum_s E_q KL(q_s || p(. | h, z_<s)):
         with z ~ q, the summed conditional KLs are an unbiased one-sample estimate of the whole KL."""
-        weights, raw = self.components(self.prior_net(h))  # (..., C), (..., C, S*K)
+        weights, raw = self.components(self.prior_net(h), self.nonsaturating)  # (..., C), (..., C, S*K)
         if self.ar:
             if z is None:
                 raise ValueError("the autoregressive prior's logits need the z whose probability they score")
             raw = raw + self.ar_logits(h, z)[..., None, :]  # (..., 1, S*K)
-        return weights, self.logits(raw)
+        return weights, self.logits(raw, self.nonsaturating)
 
     def ar_weights(self):
         return self.ar_in.weight * self.ar_in_mask, self.ar_out.weight * self.ar_out_mask  # (H, S*K), (S*K, H)
@@ -496,13 +512,13 @@ class RSSM(nn.Module):
         w_in, w_out = self.ar_weights()
         return F.linear(F.silu(self.ar_context(h) + F.linear(z, w_in)), w_out)  # (..., S*K)
 
-    def components(self, raw):
+    def components(self, raw, nonsaturating=False):
         """The prior net's output (..., C + C*S*K; C*S*K for one component) -> log-weights (..., C), raw group
         logits (..., C, S*K)."""
         if self.C == 1:
             return torch.zeros(*raw.shape[:-1], 1, device=raw.device), raw[..., None, :]
-        mix = (1 - self.unimix) * raw[..., :self.C].float().softmax(-1) + self.unimix / self.C  # (..., C), as z's
-        return torch.log(mix), raw[..., self.C:].unflatten(-1, (self.C, self.S * self.K))
+        weights = self.mix_uniform(raw[..., :self.C].float(), nonsaturating)  # (..., C), mixed as z's
+        return weights, raw[..., self.C:].unflatten(-1, (self.C, self.S * self.K))
 
     def sample_prior(self, h, generator=None):
         """z' ~ p(z' | h): a component c ~ p(c | h), then its groups: (..., D) -> (..., S*K). Only the drawn
@@ -633,7 +649,7 @@ class WorldModel(nn.Module):
         self.feat_size = feat = cfg.deter + cfg.stoch * cfg.classes  # F, the size of s_hat = [h, z]
         self.encoder = obs_pair[0](obs_space, cfg.hidden, cfg.hidden, cfg.cnn_depth)
         self.rssm = RSSM(cfg.hidden, actions, cfg.deter, cfg.stoch, cfg.classes, cfg.hidden, cfg.unimix,
-                         cfg.prior_components, cfg.prior_autoregressive)
+                         cfg.prior_components, cfg.prior_autoregressive, cfg.nonsaturating_prior)
         self.decoder = obs_pair[1](obs_space, feat, cfg.hidden, cfg.cnn_depth)
         self.reward = TwoHotHead(feat, cfg.hidden)  # trained only where the replay holds rewards
         self.cont = mlp(feat, cfg.hidden, 1, layers=2)  # logit of "not terminal", likewise

@@ -7,6 +7,7 @@ import contextlib
 import copy
 import io
 import json
+import math
 import os
 import signal
 import subprocess
@@ -209,6 +210,29 @@ def test_relaxed_winner_takes_all_moves_the_components_that_lose_and_still_bound
         assert dyn.item() >= tight.mean().item() - 1e-5  # every r bounds the KL from above
     assert losing[0.1] > 50 * losing[0.0]  # the tightest bound moves only the winner; the relaxed one both
     assert S.parse_config(["--env", "teleport"]).relaxed_wta == 0.0
+
+
+def test_a_nonsaturating_prior_moves_a_component_that_gives_the_posteriors_class_nothing():
+    """Issue 11: the 1%-mixed prior's gradient vanishes on a class it gives ~0; --nonsaturating-prior keeps every
+    value and takes the raw log-softmax's gradient, so the KL pulls such a component towards the posterior."""
+    torch.manual_seed(0)
+    pinned = {}
+    for nonsaturating in (False, True):
+        torch.manual_seed(0)
+        rssm = S.RSSM(6, 3, deter=8, stoch=2, classes=4, hidden=8, components=2, nonsaturating=nonsaturating)
+        torch.nn.init.zeros_(rssm.prior_net[-1].weight)
+        with torch.no_grad():  # component 1 gives class 0 of group 0 e^-30 of the mass, the posterior all of it
+            rssm.prior_net[-1].bias.zero_()[2 + 8] = -30.0  # weights (2), then component 0's groups (8), then 1's
+        weights, logits = rssm.prior(torch.zeros(1, 8))  # (1, 2), (1, 2, 2, 4)
+        post = torch.tensor([[[1.0, 0, 0, 0], [0, 1.0, 0, 0]]]).mul(30).log_softmax(-1)  # (1, S=2, K=4)
+        kl = S.kl_categorical(post[:, None], logits)  # (1, C=2)
+        grad, = torch.autograd.grad(kl[0, 1], rssm.prior_net[-1].bias)
+        pinned[nonsaturating] = (kl.detach(), grad[2 + 8].item(), weights.detach())
+    (kl_a, grad_a, w_a), (kl_b, grad_b, w_b) = pinned[False], pinned[True]
+    assert torch.equal(kl_a, kl_b) and torch.equal(w_a, w_b)  # the same values
+    assert kl_a[0, 1] - kl_a[0, 0] == pytest.approx(math.log(0.25 / (0.01 / 4)), rel=1e-4)  # the floor: u / K
+    assert abs(grad_a) < 1e-9 and grad_b == pytest.approx(-1.0, abs=1e-3)  # saturated; pulled at full strength
+    assert not S.parse_config(["--env", "teleport"]).nonsaturating_prior
 
 
 # --- RSSM ------------------------------------------------------------------------------------------------
