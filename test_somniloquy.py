@@ -215,7 +215,6 @@ def test_relaxed_winner_takes_all_moves_the_components_that_lose_and_still_bound
 def test_a_nonsaturating_prior_moves_a_component_that_gives_the_posteriors_class_nothing():
     """Issue 11: the 1%-mixed prior's gradient vanishes on a class it gives ~0; --nonsaturating-prior keeps every
     value and takes the raw log-softmax's gradient, so the KL pulls such a component towards the posterior."""
-    torch.manual_seed(0)
     pinned = {}
     for nonsaturating in (False, True):
         torch.manual_seed(0)
