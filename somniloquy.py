@@ -496,7 +496,7 @@ class RSSM(nn.Module):
         group given the earlier groups of ``z`` (..., S*K), a sample whose probability is being scored (teacher
         forcing). KL(q || p) for a posterior q of independent groups is then sum_s E_q KL(q_s || p(. | h, z_<s)):
         with z ~ q, the summed conditional KLs are an unbiased one-sample estimate of the whole KL."""
-        weights, raw = self.components(self.prior_net(h), self.nonsaturating)  # (..., C), (..., C, S*K)
+        weights, raw = self.components(self.prior_net(h))  # (..., C), (..., C, S*K)
         if self.ar:
             if z is None:
                 raise ValueError("the autoregressive prior's logits need the z whose probability they score")
@@ -512,12 +512,12 @@ class RSSM(nn.Module):
         w_in, w_out = self.ar_weights()
         return F.linear(F.silu(self.ar_context(h) + F.linear(z, w_in)), w_out)  # (..., S*K)
 
-    def components(self, raw, nonsaturating=False):
+    def components(self, raw):
         """The prior net's output (..., C + C*S*K; C*S*K for one component) -> log-weights (..., C), raw group
         logits (..., C, S*K)."""
         if self.C == 1:
             return torch.zeros(*raw.shape[:-1], 1, device=raw.device), raw[..., None, :]
-        weights = self.mix_uniform(raw[..., :self.C].float(), nonsaturating)  # (..., C), mixed as z's
+        weights = self.mix_uniform(raw[..., :self.C].float(), self.nonsaturating)  # (..., C), mixed as z's
         return weights, raw[..., self.C:].unflatten(-1, (self.C, self.S * self.K))
 
     def sample_prior(self, h, generator=None):
