@@ -135,6 +135,9 @@ class Config:
     relaxed_wta: float = flag(0.0, "with --prior-components > 1: share of the dynamics term's responsibilities spread "
                               "evenly over the components, so that every component learns, not only the nearest "
                               "(relaxed winner-takes-all; 0: the tightest bound)", True)
+    relaxed_wta_steps: int = flag(0, "with --relaxed-wta: the share decays linearly to 0 by this env step, so that the "
+                                  "components, once each has found an outcome, sharpen under the tightest bound "
+                                  "(0: it stays)", True)
     nonsaturating_prior: bool = flag(False, "the prior's logits and weights learn by the gradient of their raw "
                                      "log-softmax, not of the 1%%-mixed probabilities, which vanishes on a class the "
                                      "prior gives ~0 (a mixture's component then never moves there); values unchanged",
@@ -208,13 +211,15 @@ def parse_config(argv=None) -> Config:
         env_defaults.pop("prior_components", None)
     cfg = Config(**{**env_defaults, **preset, **given})
     for f in dataclasses.fields(Config):  # every count is positive
-        if f.type is int and f.name not in ("seed", "layout_seed", "world_seed", "prior_autoregressive") \
+        if f.type is int and f.name not in ("seed", "layout_seed", "world_seed", "prior_autoregressive",
+                                                   "relaxed_wta_steps") \
                 and getattr(cfg, f.name) <= 0:
             parser.error(f"--{f.name.replace('_', '-')} must be positive, got {getattr(cfg, f.name)}")
     checks = [(cfg.d_model % cfg.heads == 0, f"--d-model ({cfg.d_model}) must be divisible by --heads ({cfg.heads})"),
               (cfg.max_tokens >= 3, "--max-tokens must be at least 3 (BOS, one word, EOS)"),
               (0 <= cfg.unimix < 1 and 0 <= cfg.dropout < 1, "--unimix and --dropout must lie in [0, 1)"),
               (0 <= cfg.relaxed_wta < 1, "--relaxed-wta must lie in [0, 1)"),
+              (cfg.relaxed_wta_steps >= 0, "--relaxed-wta-steps must be 0 or positive"),
               (cfg.prior_autoregressive == 0 or (cfg.prior_autoregressive > 0 and cfg.prior_components == 1
                                                  and cfg.stoch > 1),
                "--prior-autoregressive must be 0 or positive, with --prior-components 1 and --stoch above 1"),
@@ -991,18 +996,28 @@ def narrate_windows(narrate, vocab, states, windows, max_tokens):
 
 # ==== 6. The Algorithm 1 update: world model + translator (lines 9-20) =================================
 
-def world_model_loss(wm: WorldModel, batch, windows, tokens):
+def relaxation(cfg: Config, env_step):
+    """The relaxed winner-takes-all share at ``env_step``: --relaxed-wta, decaying linearly to 0 by
+    --relaxed-wta-steps when that is set. Early, every component learns every outcome, so none is lost; later the
+    tightest bound lets each component sharpen on the outcome it won (issue 11)."""
+    if cfg.relaxed_wta_steps == 0:
+        return cfg.relaxed_wta
+    return cfg.relaxed_wta * max(0.0, 1.0 - env_step / cfg.relaxed_wta_steps)
+
+def world_model_loss(wm: WorldModel, batch, windows, tokens, relax=None):
     """L_model = beta_pred L_pred + beta_dyn L_dyn + beta_rep L_rep + beta_trans L_trans (line 20).
 
     batch: a replayed chunk as tensors; windows (W, 3) cut from it; tokens (W, N) the narrations.
     L_pred holds the reward and continue heads when the batch holds rewards; BabyAI's exploration is reward-
     and termination-free (Section 6.1.2), so there they stay untrained.
     Also returns the posterior feats (B, T, F), detached: the actor-critic's start states.
+    ``relax``: the dynamics term's relaxed winner-takes-all share, by default --relaxed-wta (``relaxation``).
     """
     cfg = wm.cfg
     feat, h, post = wm.observe(batch)  # (B, T, F), (B, T, D), (B, T, S, K)        lines 11, 13
     prior = wm.rssm.prior(h, feat[..., cfg.deter:].detach())  # (B, T, C), (B, T, C, S, K); z: what it scores
-    dyn, rep = kl_losses(post, prior, cfg.free_bits, cfg.free_bits_dyn, cfg.free_bits_on, cfg.relaxed_wta)  # line 12
+    relax = cfg.relaxed_wta if relax is None else relax
+    dyn, rep = kl_losses(post, prior, cfg.free_bits, cfg.free_bits_dyn, cfg.free_bits_on, relax)  # line 12
     pred = wm.decoder.nll(feat, batch["obs"]).mean()
     metrics = {}
     if "reward" in batch:
@@ -1018,9 +1033,10 @@ def world_model_loss(wm: WorldModel, batch, windows, tokens):
     metrics = {"loss/pred": pred, "loss/dyn": dyn, "loss/rep": rep, "loss/trans": trans, **metrics}
     return loss, metrics, feat.detach()
 
-def train_step(wm, opt, replay, narrate, cfg: Config, rng):
+def train_step(wm, opt, replay, narrate, cfg: Config, rng, relax=None):
     """One world-model + translator update on a replayed batch; returns metrics (the gradient norm included)
-    and the batch's posterior feats (B, T, F) with its is_terminal flags (B, T) (None where reward-free)."""
+    and the batch's posterior feats (B, T, F) with its is_terminal flags (B, T) (None where reward-free).
+    ``relax`` as in ``world_model_loss``."""
     chunk = replay.sample(cfg.batch, cfg.seq_len, rng)  # line 10
     windows = cut_windows(chunk["is_first"], cfg.window, rng)  # line 14
     if len(windows) > cfg.trans_windows:  # a random subset: the translator's cost grows with W
@@ -1028,7 +1044,7 @@ def train_step(wm, opt, replay, narrate, cfg: Config, rng):
     tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
                                              cfg.max_tokens), device=cfg.device)  # line 15
     batch = to_torch(chunk, wm.encoder.keys, cfg.device)
-    loss, metrics, feat = world_model_loss(wm, batch, windows, tokens)  # lines 11-19
+    loss, metrics, feat = world_model_loss(wm, batch, windows, tokens, relax)  # lines 11-19
     opt.zero_grad(set_to_none=True)
     loss.backward()
     metrics["grad_norm"] = nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
@@ -1720,7 +1736,8 @@ class Run:
 
     def update(self):
         """Lines 9-20; online, then the actor-critic in imagination from the batch's posterior states."""
-        metrics, feat, is_terminal = train_step(self.wm, self.opt, self.replay, self.spec.narrate, self.cfg, self.rng)
+        metrics, feat, is_terminal = train_step(self.wm, self.opt, self.replay, self.spec.narrate, self.cfg, self.rng,
+                                                relaxation(self.cfg, self.step))
         if self.ac is not None:
             metrics.update(actor_critic_from_replay(self.wm, self.ac, feat, is_terminal, self.cfg.horizon))
             metrics["train_return"] = float(np.mean(self.returns[-20:])) if self.returns else None

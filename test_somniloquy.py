@@ -212,6 +212,19 @@ def test_relaxed_winner_takes_all_moves_the_components_that_lose_and_still_bound
     assert S.parse_config(["--env", "teleport"]).relaxed_wta == 0.0
 
 
+def test_the_relaxation_decays_to_the_tightest_bound_by_its_env_step_in_the_online_update(tmp_path, monkeypatch):
+    cfg = tiny_config(*TINY_TELEPORT, "--relaxed-wta", "0.4", "--relaxed-wta-steps", "1000")
+    assert [S.relaxation(cfg, s) for s in (0, 250, 1000, 5000)] == pytest.approx([0.4, 0.3, 0.0, 0.0])
+    assert S.relaxation(tiny_config(*TINY_TELEPORT, "--relaxed-wta", "0.4"), 5000) == 0.4  # 0 steps: it stays
+    seen, kl_losses = [], S.kl_losses
+    monkeypatch.setattr(S, "kl_losses", lambda *a: seen.append(a[-1]) or kl_losses(*a))
+    run = S.Run(cfg, S.ENVS["teleport"], str(tmp_path))
+    for step in (250, 1000):
+        run.step = step
+        run.update()
+    assert seen == pytest.approx([0.3, 0.0])  # the online update scores L_dyn at the env step's share
+
+
 def test_a_nonsaturating_prior_moves_a_component_that_gives_the_posteriors_class_nothing():
     """Issue 11: the 1%-mixed prior's gradient vanishes on a class it gives ~0; --nonsaturating-prior keeps every
     value and takes the raw log-softmax's gradient, so the KL pulls such a component towards the posterior."""
