@@ -75,13 +75,16 @@ def flag(default, help_text, saved=False, **kw):
 
 
 ENV_DEFAULTS = {"babyai": {"horizon": 31, "eval_episodes": 10},  # a flag given always wins
-                "teleport": {"horizon": 15, "eval_episodes": 15, "prior_components": 4},  # issue 11: coherent landings
+                # issue 11: a mixture for coherent landings; every component learns early, sharpens later
+                "teleport": {"horizon": 15, "eval_episodes": 15, "prior_components": 4, "relaxed_wta": 0.05,
+                             "relaxed_wta_steps": 20_000, "nonsaturating_prior": True},
                 # windows up to 16 cut a 16 x 64 chunk into ~130: the translator trains on nearly all of them (the
                 # authors' 64 windows of 16 cover the whole batch); 48 left 63% of the batch untranslated (issue 10)
                 "crafter": {"horizon": 15, "eval_episodes": 15, "window": 16, "trans_windows": 128,
                             "eval_steps": 10_000},
                 "thor": {"horizon": 15, "eval_episodes": 15, "window": 16, "trans_windows": 128, "eval_steps": 10_000}}
 PER_ENV = {k for defaults in ENV_DEFAULTS.values() for k in defaults}
+MIXTURE_DEFAULTS = ("prior_components", "relaxed_wta", "relaxed_wta_steps", "nonsaturating_prior")
 # --scale paper: DreamerV3's "L" model size (its 2023 paper, ~77M parameters) at the paper's train ratio 512 and
 # 1M env steps, with the translator of the paper's authors; for a GPU. Their own Crafter runs used ~100M
 # parameters with a block-diagonal GRU (deter 6144), which the plain GRU here does not have. A flag given wins.
@@ -202,13 +205,15 @@ def parse_config(argv=None) -> Config:
     for f in dataclasses.fields(Config):
         per_env = f.name in PER_ENV
         name, shown = "--" + f.name.replace("_", "-"), "per environment" if per_env else f.default
-        kw = {"action": "store_true"} if f.type is bool else {"type": f.type, "choices": f.metadata.get("choices")}
+        kw = {"action": argparse.BooleanOptionalAction if per_env else "store_true"} if f.type is bool else \
+            {"type": f.type, "choices": f.metadata.get("choices")}  # a per-env switch can be turned off: --no-...
         parser.add_argument(name, default=None, help=f"{f.metadata['help']} (default: {shown})", **kw)
     given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}  # None: not given
     preset = PAPER_SCALE if given.get("scale") == "paper" else {}
     env_defaults = dict(ENV_DEFAULTS[given.get("env", Config.env)])
-    if given.get("prior_autoregressive"):  # an autoregressive prior replaces the teleporter's mixture
-        env_defaults.pop("prior_components", None)
+    if given.get("prior_autoregressive") or given.get("prior_components") == 1:  # another prior replaces the
+        for k in MIXTURE_DEFAULTS:  # teleporter's mixture, and its training of the mixture with it
+            env_defaults.pop(k, None)
     cfg = Config(**{**env_defaults, **preset, **given})
     for f in dataclasses.fields(Config):  # every count is positive
         if f.type is int and f.name not in ("seed", "layout_seed", "world_seed", "prior_autoregressive",

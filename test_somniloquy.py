@@ -209,13 +209,14 @@ def test_relaxed_winner_takes_all_moves_the_components_that_lose_and_still_bound
         losing[relax] = grad[:, 1].abs().sum().item()
         assert dyn.item() >= tight.mean().item() - 1e-5  # every r bounds the KL from above
     assert losing[0.1] > 50 * losing[0.0]  # the tightest bound moves only the winner; the relaxed one both
-    assert S.parse_config(["--env", "teleport"]).relaxed_wta == 0.0
+    assert S.parse_config([]).relaxed_wta == 0.0 and S.parse_config(["--env", "teleport"]).relaxed_wta == 0.05
 
 
 def test_the_relaxation_decays_to_the_tightest_bound_by_its_env_step_in_the_online_update(tmp_path, monkeypatch):
     cfg = tiny_config(*TINY_TELEPORT, "--relaxed-wta", "0.4", "--relaxed-wta-steps", "1000")
     assert [S.relaxation(cfg, s) for s in (0, 250, 1000, 5000)] == pytest.approx([0.4, 0.3, 0.0, 0.0])
-    assert S.relaxation(tiny_config(*TINY_TELEPORT, "--relaxed-wta", "0.4"), 5000) == 0.4  # 0 steps: it stays
+    constant = tiny_config(*TINY_TELEPORT, "--relaxed-wta", "0.4", "--relaxed-wta-steps", "0")
+    assert S.relaxation(constant, 5000) == 0.4  # 0 steps: it stays
     seen, kl_losses = [], S.kl_losses
     monkeypatch.setattr(S, "kl_losses", lambda *a: seen.append(a[-1]) or kl_losses(*a))
     run = S.Run(cfg, S.ENVS["teleport"], str(tmp_path))
@@ -244,7 +245,7 @@ def test_a_nonsaturating_prior_moves_a_component_that_gives_the_posteriors_class
     assert torch.equal(kl_a, kl_b) and torch.equal(w_a, w_b)  # the same values
     assert kl_a[0, 1] - kl_a[0, 0] == pytest.approx(math.log(0.25 / (0.01 / 4)), rel=1e-4)  # the floor: u / K
     assert abs(grad_a) < 1e-9 and grad_b == pytest.approx(-1.0, abs=1e-3)  # saturated; pulled at full strength
-    assert not S.parse_config(["--env", "teleport"]).nonsaturating_prior
+    assert not S.parse_config([]).nonsaturating_prior and S.parse_config(["--env", "teleport"]).nonsaturating_prior
 
 
 # --- RSSM ------------------------------------------------------------------------------------------------
@@ -1290,9 +1291,14 @@ def test_one_horizon_flag_with_a_default_per_environment():
 
 
 def test_an_autoregressive_prior_takes_the_place_of_the_teleporters_mixture():
-    assert S.parse_config(["--env", "teleport"]).prior_components == 4
+    mixture = S.parse_config(["--env", "teleport"])
+    assert (mixture.prior_components, mixture.relaxed_wta_steps, mixture.nonsaturating_prior) == (4, 20_000, True)
     ar = S.parse_config(["--env", "teleport", "--prior-autoregressive", "64"])
     assert (ar.prior_components, ar.prior_autoregressive, ar.horizon) == (1, 64, 15)  # the other defaults stay
+    for other in (ar, S.parse_config(["--env", "teleport", "--prior-components", "1"])):  # the mixture's training goes
+        assert (other.relaxed_wta, other.relaxed_wta_steps, other.nonsaturating_prior) == (0.0, 0, False)
+    before = S.parse_config(["--env", "teleport", "--relaxed-wta", "0", "--no-nonsaturating-prior"])
+    assert (before.relaxed_wta, before.nonsaturating_prior) == (0.0, False)  # the mixture as trained before
 
 
 def test_imagination_with_given_actions_follows_them_in_order():
