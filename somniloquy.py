@@ -217,7 +217,7 @@ def parse_config(argv=None) -> Config:
     cfg = Config(**{**env_defaults, **preset, **given})
     for f in dataclasses.fields(Config):  # every count is positive
         if f.type is int and f.name not in ("seed", "layout_seed", "world_seed", "prior_autoregressive",
-                                                   "relaxed_wta_steps") \
+                                            "relaxed_wta_steps") \
                 and getattr(cfg, f.name) <= 0:
             parser.error(f"--{f.name.replace('_', '-')} must be positive, got {getattr(cfg, f.name)}")
     checks = [(cfg.d_model % cfg.heads == 0, f"--d-model ({cfg.d_model}) must be divisible by --heads ({cfg.heads})"),
