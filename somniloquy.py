@@ -2125,5 +2125,6 @@ def find_run(cfg: Config, run_dir, final_name, keys):
     final = os.path.join(run_dir, final_name)
     return ("finished", final) if os.path.exists(final) and not cfg.retrain else ("fresh", None)
 
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -15,6 +15,8 @@ A trial of other settings names itself: --tag NAME puts its runs in runs/benchma
 in benchmark/results/teleport-NAME.*, e.g. python benchmark/teleport.py --tag fbdyn0 --seeds 0 -- --free-bits-dyn 0
 --jobs 2 runs two trainings at once, one CPU thread each (their wall times then are not the default run's;
 time the default run alone).
+--combine TAG [TAG ...] trains nothing: it puts the results of finished benchmarks (teleport-TAG.json, e.g. runs made
+at different times or kept on other machines) into one table and plot, teleport-NAME.* with NAME from --tag.
 """
 
 import argparse
@@ -46,8 +48,17 @@ def main():
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     parser.add_argument("--reuse", action="store_true", help="reuse finished runs of the same settings (somniloquy.py "
                         "then only redoes their report); peak memory is then not measured")
+    parser.add_argument("--combine", nargs="+", metavar="TAG", help="train nothing: one table and plot of the "
+                        "results in benchmark/results/teleport-TAG.json for each TAG")
     args = parse_args(parser, OUT)
     args.name = "teleport" + (f"-{args.tag}" if args.tag else "")
+    if args.combine:
+        missing = [tag for tag in args.combine if not os.path.exists(os.path.join(OUT, f"teleport-{tag}.json"))]
+        if missing:
+            parser.error(f"--combine: no benchmark/results/teleport-TAG.json for {', '.join(missing)}")
+        if args.tag in args.combine:
+            parser.error(f"--combine: --tag {args.tag} would overwrite one of the results it combines")
+        return combine(args)
     runs = [(setting, seed, os.path.join("runs", f"benchmark-{args.name}", f"{setting.replace(' ', '-')}-seed{seed}"),
              ["--env", "teleport", "--seed", str(seed), *([] if args.reuse else ["--retrain"]), *args.extra])
             for seed in args.seeds for setting in args.settings]
@@ -57,17 +68,36 @@ def main():
     print(open(os.path.join(OUT, f"{args.name}.md")).read())
 
 
-def write(results, args):
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    summary = {"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra, "reused": args.reuse,
-               "peak_memory_mb_per_run": None if args.reuse else round(peak_mb), "results": results}
+def combine(args):
+    """One report of several finished benchmarks: their results side by side, each source's machine and flags named."""
+    sources = {f"teleport-{tag}.json": json.load(open(os.path.join(OUT, f"teleport-{tag}.json"))) for tag in args.combine}
+    results = [r for s in sources.values() for r in s["results"]]
+    peaks = [s["peak_memory_mb_per_run"] for s in sources.values() if s["peak_memory_mb_per_run"]]
+    described = "; ".join(f"`{name}` ({s['machine']}, {s['jobs']} at a time, flags "
+                          f"`{' '.join(s['extra_flags']) or 'defaults'}`)" for name, s in sources.items())
+    machines = {s["machine"] for s in sources.values()}
+    write(results, args, {"machine": machines.pop() if len(machines) == 1 else "several machines, named below",
+                          "combined_from": {name: {k: v for k, v in s.items() if k != "results"}
+                                            for name, s in sources.items()}},
+          f"Runs combined from {described}.", max(peaks) if peaks else None)
+    print(open(os.path.join(OUT, f"{args.name}.md")).read())
+
+
+def write(results, args, provenance=None, runs_line=None, peak_mb=None):
+    """teleport-NAME.{json,png,md}: each run's final evaluation, mean +- std per setting, curves. provenance, runs_line
+    and peak_mb describe combined results; by default they are this invocation's (its flags, its runs' peak memory)."""
+    if provenance is None:
+        peak_mb = None if args.reuse else round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
+        provenance = {"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra, "reused": args.reuse}
+        runs_line = f"Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`."
+    summary = {**provenance, "peak_memory_mb_per_run": peak_mb, "results": results}
     json.dump(summary, open(os.path.join(OUT, f"{args.name}.json"), "w"), indent=2)
     plot_settings(results, [("tvd", "TVD (episodes averaged)", (0, 1), "floor"),
                             ("return", "evaluation return", (-0.05, 1.05), None)],
                   os.path.join(OUT, f"{args.name}.png"))
-    lines = [f"# Research questions 2 and 3 on the stochastic teleporter ({machine()})", "",
+    lines = [f"# Research questions 2 and 3 on the stochastic teleporter ({summary['machine']})", "",
              f"Final evaluation of each run (15 episodes; 30 sampled plans of 15 steps from each start state). "
-             f"Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`.", "",
+             f"{runs_line}", "",
              "| setting | seed | TVD (perfect-model floor) | per start state (floor) | pooled (floor) | unreadable | "
              "eval return | plan BLEU-4 | training time |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
@@ -84,7 +114,7 @@ def write(results, args):
             (m, ms), (p, ps) = mean_std([f["mean_tvd"] for f in runs]), mean_std([f["pooled_tvd"] for f in runs])
             lines.append(f"| **{setting}, mean ± std** | {len(runs)} seeds | {t:.3f} ± {ts:.3f} | "
                          f"{m:.3f} ± {ms:.3f} | {p:.3f} ± {ps:.3f} | | {ret:.2f} ± {rs:.2f} | | |")
-    memory = "not measured (reused runs)" if args.reuse else f"{round(peak_mb)} MB"
+    memory = "not measured (reused runs)" if peak_mb is None else f"{peak_mb} MB"
     lines += ["", "- training time: prefill, updates and evaluations, from each run's checkpoint",
               f"- peak memory of a run: {memory}", "", f"![curves]({args.name}.png)"]
     open(os.path.join(OUT, f"{args.name}.md"), "w").write("\n".join(lines) + "\n")
