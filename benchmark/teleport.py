@@ -56,6 +56,8 @@ def main():
         missing = [tag for tag in args.combine if not os.path.exists(os.path.join(OUT, f"teleport-{tag}.json"))]
         if missing:
             parser.error(f"--combine: no benchmark/results/teleport-TAG.json for {', '.join(missing)}")
+        if args.extra or args.reuse:
+            parser.error("--combine trains nothing: it takes no --reuse and no flags for somniloquy.py")
         if args.tag in args.combine:
             parser.error(f"--combine: --tag {args.tag} would overwrite one of the results it combines")
         return combine(args)
