@@ -211,8 +211,9 @@ def parse_config(argv=None) -> Config:
     given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}  # None: not given
     preset = PAPER_SCALE if given.get("scale") == "paper" else {}
     env_defaults = dict(ENV_DEFAULTS[given.get("env", Config.env)])
-    if given.get("prior_autoregressive") or given.get("prior_components") == 1:  # another prior replaces the
-        for k in MIXTURE_DEFAULTS:  # teleporter's mixture, and its training of the mixture with it
+    # another prior replaces the teleporter's mixture, and the mixture's training goes with it
+    if given.get("prior_autoregressive") or given.get("prior_components") == 1:
+        for k in MIXTURE_DEFAULTS:
             env_defaults.pop(k, None)
     cfg = Config(**{**env_defaults, **preset, **given})
     for f in dataclasses.fields(Config):  # every count is positive

@@ -64,7 +64,7 @@ def main():
     runs = [(setting, seed, os.path.join("runs", f"benchmark-{args.name}", f"{setting.replace(' ', '-')}-seed{seed}"),
              ["--env", "teleport", "--seed", str(seed), *([] if args.reuse else ["--retrain"]), *args.extra])
             for seed in args.seeds for setting in args.settings]
-    run_settings(runs, args.jobs, summarise, lambda results: write(results, args),
+    run_settings(runs, args.jobs, summarise, lambda results: write(results, args, *this_invocation(args)),
                  lambda r: f"{r['setting']} seed {r['seed']}: final TVD {r['final']['tvd']}, "
                            f"return {r['final']['return']:.2f}, trained in {r['training_s']} s")
     print(open(os.path.join(OUT, f"{args.name}.md")).read())
@@ -85,13 +85,16 @@ def combine(args):
     print(open(os.path.join(OUT, f"{args.name}.md")).read())
 
 
-def write(results, args, provenance=None, runs_line=None, peak_mb=None):
-    """teleport-NAME.{json,png,md}: each run's final evaluation, mean +- std per setting, curves. provenance, runs_line
-    and peak_mb describe combined results; by default they are this invocation's (its flags, its runs' peak memory)."""
-    if provenance is None:
-        peak_mb = None if args.reuse else round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
-        provenance = {"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra, "reused": args.reuse}
-        runs_line = f"Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`."
+def this_invocation(args):
+    """What write() says of runs this invocation made: machine and flags, a line for the table, their peak memory."""
+    peak_mb = None if args.reuse else round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
+    return ({"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra, "reused": args.reuse},
+            f"Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`.", peak_mb)
+
+
+def write(results, args, provenance, runs_line, peak_mb):
+    """teleport-NAME.{json,png,md}: each run's final evaluation, mean +- std per setting, curves; provenance (machine,
+    flags), runs_line and peak_mb (None: not measured) say where the results come from."""
     summary = {**provenance, "peak_memory_mb_per_run": peak_mb, "results": results}
     json.dump(summary, open(os.path.join(OUT, f"{args.name}.json"), "w"), indent=2)
     plot_settings(results, [("tvd", "TVD (episodes averaged)", (0, 1), "floor"),
