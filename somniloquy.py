@@ -201,7 +201,8 @@ ONLINE_KEYS = tuple(k for k in SAVED if k not in OFFLINE_ONLY)
 
 
 def parse_config(argv=None) -> Config:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    # prog: called in-process (a test, a notebook) argparse would name the caller, not this file
+    parser = argparse.ArgumentParser(prog="somniloquy.py", description=__doc__.split("\n\n")[0])
     for f in dataclasses.fields(Config):
         per_env = f.name in PER_ENV
         name, shown = "--" + f.name.replace("_", "-"), "per environment" if per_env else f.default

@@ -678,6 +678,7 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
 def test_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
     result = run_main(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr and "error" in result.stderr
+    assert not result.stderr.startswith("usage") or result.stderr.startswith("usage: somniloquy.py")  # not pytest
     assert not os.path.exists(tmp_path / "run")
 
 
@@ -1591,6 +1592,7 @@ def test_an_evaluation_draws_nothing_from_the_training_runs_random_stream(tmp_pa
 def test_crafter_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
     result = run_main(*args, "--run-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert result.returncode == 2 and "Traceback" not in result.stderr and "error" in result.stderr
+    assert not result.stderr.startswith("usage") or result.stderr.startswith("usage: somniloquy.py")  # not pytest
     assert not os.path.exists(tmp_path / "run")
 
 
