@@ -1367,7 +1367,8 @@ def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_en
     the episode terminates": ``plan_lengths(wm, feats)`` says where the model predicts the end (one of the
     plan_lengths_* functions), ``real_end(info)`` ends the real episode beyond the env's own flags (a BabyAI
     mission ends at its goal). A plan's score compares its translation (up to the predicted end) with the
-    narration of its execution.
+    narration of its execution; a plan the real episode cuts short, an end the model did not foresee, is scored
+    against the narration of the steps that happened: it said more than happened.
     Returns the plans (what was said, what happened, where in which episode; the first ``frames`` plans also
     with the pictures of their execution, ``env.frame()``) and the episodes as records (start_episode's keys).
     """
