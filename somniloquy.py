@@ -77,7 +77,7 @@ def flag(default, help_text, saved=False, **kw):
 ENV_DEFAULTS = {"babyai": {"horizon": 31, "eval_episodes": 10},  # a flag given always wins
                 # issue 11: a mixture for coherent landings; every component learns early, sharpens later
                 "teleport": {"horizon": 15, "eval_episodes": 15, "prior_components": 4, "relaxed_wta": 0.05,
-                             "relaxed_wta_steps": 20_000, "nonsaturating_prior": True},
+                             "relaxed_wta_steps": 20_000, "nonsaturating_prior": True, "keep_replay": True},
                 # windows up to 16 cut a 16 x 64 chunk into ~130: the translator trains on nearly all of them (the
                 # authors' 64 windows of 16 cover the whole batch); 48 left 63% of the batch untranslated (issue 10)
                 "crafter": {"horizon": 15, "eval_episodes": 15, "window": 16, "trans_windows": 128,
@@ -191,6 +191,8 @@ class Config:
                             "ratio = batch * seq-len / train-every replayed steps per env step)", True)
     eval_steps: int = flag(5_000, "online: env steps between evaluations (crafter, thor 10000)")
     tvd_plans: int = flag(30, "teleport: plans with sampled latents drawn from each start state")
+    keep_replay: bool = flag(False, "online: save the replay as replay.npz when the run finishes, for diagnoses "
+                             "after the fact (teleport on: under 1 MB; off elsewhere: image observations are large)")
     log_every: int = flag(50, "updates between metric lines")
 
 
@@ -1705,7 +1707,7 @@ class Run:
                 self.replay.add_episode(ep)
             self.step, self.updates, self.returns, self.explore_s, self.train_s = steps, 0, [], time.time() - t0, 0.0
             if not spec.online:
-                np.savez_compressed(os.path.join(run_dir, "replay.npz"), **self.replay.flat)  # extrinsic baseline
+                save_npz_atomic(self.replay.flat, os.path.join(run_dir, "replay.npz"))  # extrinsic baseline
         else:
             self.wm.load_state_dict(state["wm"]), self.opt.load_state_dict(state["opt"])
             self.log.restore(state["rows"])
@@ -1813,6 +1815,8 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
             "history": evals, "timing": {"explore_s": round(run.explore_s, 1), "train_s": round(train_s, 1),
                                          "updates_per_s": round(run.total / train_s, 2)},
             **({"actor": run.ac.actor.state_dict(), "critic": run.ac.critic.state_dict()} if run.ac else {})}
+    if spec.online and cfg.keep_replay:  # the episode in progress is left out, as a resumed run cuts it
+        save_npz_atomic(run.replay.flat, os.path.join(run_dir, "replay.npz"))
     save_final(ckpt, os.path.join(run_dir, final))  # before any report, which a rerun redoes
     print(f"saved {os.path.join(run_dir, final)}; random data {run.explore_s:.0f} s, training {train_s:.0f} s")
     return run.wm, ckpt, os.path.join(run_dir, final)
@@ -2060,6 +2064,16 @@ def save_atomic(obj, path):
     finally:
         if os.path.exists(path + ".tmp"):
             os.remove(path + ".tmp")
+
+def save_npz_atomic(arrays, path):
+    """Arrays (a replay) saved compressed, whole or not at all, as save_atomic."""
+    tmp = path[:-len(".npz")] + ".tmp.npz"  # numpy would add .npz to a name without it
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 def as_tensors(arrays):
     """numpy arrays as tensors sharing their memory: torch.save writes a tensor's bytes straight into the file, while a

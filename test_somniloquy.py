@@ -1073,6 +1073,9 @@ def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoint
     assert [r["env_steps"] for r in evals] == [300, 600]
     assert [r["updates"] for r in train] == [10, 20, 30, 40, 50]  # (600 - 200) / 8 updates, one line per 10
     assert all(0 <= r["return"] <= 1 for r in evals)
+    replay = np.load(os.path.join(run_dir, "replay.npz"))  # kept for diagnoses after the fact (--keep-replay)
+    assert {"image", "action", "narrator_state", "is_first", "is_terminal"} <= set(replay.files)
+    assert replay["is_first"][0] and 200 < len(replay["is_first"]) <= 600 + replay["is_first"].sum()
     again = run_main(*TINY, *TINY_TELEPORT, "--run-dir", run_dir, cwd=tmp_path)
     assert again.returncode == 0 and "reusing the trained run" in again.stdout, again.stderr
     babyai = run_main(*TINY, "--run-dir", str(tmp_path / "bb"), cwd=tmp_path)
@@ -1566,6 +1569,7 @@ def test_crafter_smoke_run_trains_online_scores_plans_and_refuses(tmp_path):
     assert "said before acting" in first.stdout
     for name in ("somniloquy.pt", "metrics.jsonl", "plan_bleu.png", "plans.png", "report.json"):
         assert os.path.exists(os.path.join(run_dir, name)), name
+    assert not os.path.exists(os.path.join(run_dir, "replay.npz"))  # image replays are not kept unless asked
     evals = [r for r in map(json.loads, open(os.path.join(run_dir, "metrics.jsonl"))) if "plan_bleu4" in r]
     assert [r["env_steps"] for r in evals] == [400] and 0 <= evals[0]["constant_bleu4"] <= 1
     again = run_main(*TINY, *TINY_CRAFTER, "--run-dir", run_dir, cwd=tmp_path)

@@ -16,8 +16,8 @@ coherent landings) or incoherence (samples that are no single landing), against 
 the control (``coherence_diagnosis``). And how much of a run's headline TVD is the luck of its one final
 evaluation: the final model evaluated again with other evaluation seeds (``evaluation_spread``, ``--evals``).
 Then the same one-step test at each of the four teleporters (``every_teleporter``), and whether the prior predicts
-the coin flips of its own data (``landing_fit``: its odds at real uses held out and, given the run's replay with
-``--replays``, at the uses it trained on).
+the coin flips of its own data (``landing_fit``: its odds at real uses held out and, given the run's replay, at
+the uses it trained on: the replay.npz a run saves when it finishes, or one named with ``--replays``).
 
 Writes benchmark/results/teleport_diagnosis[-TAG].{json,md}. Run from the repository root after
 benchmark/teleport.py:
@@ -480,17 +480,23 @@ def main():
     parser.add_argument("--tag", default="", help="write teleport_diagnosis-TAG.{json,md} instead")
     parser.add_argument("--evals", type=int, default=10, help="further evaluations of each final model (0: none)")
     parser.add_argument("--replays", nargs="+", default=[], help="each run's replay, in the order of the runs: a copy "
-                        "of its resume.pt taken before it finished, an .npz, or - for none (default: none)")
+                        "of its resume.pt taken before it finished, an .npz, or - for none (default: the replay.npz "
+                        "in the run directory, where the run saved one)")
     args = parser.parse_args()
     if args.replays and len(args.replays) != len(args.run_dirs):
         parser.error(f"--replays names {len(args.replays)} files for {len(args.run_dirs)} runs")
+    missing = [f for f in args.replays if f != "-" and not os.path.isfile(f)]
+    if missing:
+        parser.error(f"--replays: no such file: {', '.join(missing)}")
     name = "teleport_diagnosis" + (f"-{args.tag}" if args.tag else "")
     run_dirs = args.run_dirs or sorted(glob.glob(os.path.join("runs", "benchmark-teleport", "*")))
     run_dirs = [d for d in run_dirs if os.path.isfile(os.path.join(d, "somniloquy.pt"))]
     if not run_dirs:
         parser.error("no trained run found: run benchmark/teleport.py first, or name run directories")
-    replays = {d: f for d, f in zip(args.run_dirs, args.replays) if f != "-"}
-    results = [diagnose(d, args.plans, args.evals, replays.get(d)) for d in run_dirs]
+    replays = {d: os.path.join(d, "replay.npz") for d in run_dirs if os.path.isfile(os.path.join(d, "replay.npz"))}
+    replays.update(zip(args.run_dirs, args.replays))  # a replay named wins; - for none
+    results = [diagnose(d, args.plans, args.evals, None if replays.get(d, "-") == "-" else replays[d])
+               for d in run_dirs]
     os.makedirs(OUT, exist_ok=True)
     json.dump(results, open(os.path.join(OUT, name + ".json"), "w"), indent=2)
     lines = ["# Blue teleporter from the start state: the world model's landing vs the translator's", "",
