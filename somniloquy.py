@@ -611,7 +611,8 @@ def kl_mixture_parts(post, weights, prior, relax=0.0):
     ``relax`` > 0 takes r' = (1 - relax) r + relax / C instead, relaxed winner-takes-all (Rupprecht et al., 2017):
     any r bounds the KL from above, and with the tightest one only the component nearest the posterior learns, so
     at a 2-way landing one component can win both outcomes and sit between them while the others never move
-    there (the right purple teleporter, issue 11). The relaxed bound pulls every component a little."""
+    there (the right purple teleporter, issue 11). The relaxed bound pulls every component a little; the weights
+    w learn r' too, so while relaxed none falls below ~relax / C."""
     kl = kl_categorical(post[..., None, :, :], prior)  # (..., C)
     r = (weights - kl).softmax(-1).detach() * (1 - relax) + relax / kl.shape[-1]  # (..., C)
     return (r * kl).sum(-1), (torch.xlogy(r, r) - r * weights).sum(-1)  # (...), (...); xlogy: 0 log 0 = 0
