@@ -72,11 +72,11 @@ def main():
 
 def combine(args):
     """One report of several finished benchmarks: their results side by side, each source's machine and flags named."""
-    sources = {f"teleport-{tag}.json": json.load(open(os.path.join(OUT, f"teleport-{tag}.json"))) for tag in args.combine}
+    sources = {f"teleport-{tag}.json": json.load(open(os.path.join(OUT, f"teleport-{tag}.json")))
+               for tag in args.combine}
     results = [r for s in sources.values() for r in s["results"]]
     peaks = [s["peak_memory_mb_per_run"] for s in sources.values() if s["peak_memory_mb_per_run"]]
-    described = "; ".join(f"`{name}` ({s['machine']}, {s['jobs']} at a time, flags "
-                          f"`{' '.join(s['extra_flags']) or 'defaults'}`)" for name, s in sources.items())
+    described = "; ".join(source_line(name, s) for name, s in sources.items())
     machines = {s["machine"] for s in sources.values()}
     write(results, args, {"machine": machines.pop() if len(machines) == 1 else "several machines, named below",
                           "combined_from": {name: {k: v for k, v in s.items() if k != "results"}
@@ -85,11 +85,20 @@ def combine(args):
     print(open(os.path.join(OUT, f"{args.name}.md")).read())
 
 
+def source_line(name, s):
+    """A finished benchmark's provenance in a few words (benchmarks before session 22 did not record threads)."""
+    threads = f", {s['threads_per_run'] or 'all'} CPU thread(s) each" if "threads_per_run" in s else ""
+    flags = " ".join(s["extra_flags"]) or "defaults"
+    return f"`{name}` ({s['machine']}, {s['jobs']} at a time{threads}, flags `{flags}`)"
+
+
 def this_invocation(args):
     """What write() says of runs this invocation made: machine and flags, a line for the table, their peak memory."""
     peak_mb = None if args.reuse else round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
-    return ({"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra, "reused": args.reuse},
-            f"Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`.", peak_mb)
+    threads = "1" if args.jobs > 1 else os.environ.get("OMP_NUM_THREADS")  # None: torch's default, every core
+    return ({"machine": machine(), "jobs": args.jobs, "threads_per_run": threads, "extra_flags": args.extra,
+             "reused": args.reuse}, f"Runs: {args.jobs} at a time, {threads or 'all'} CPU thread(s) each; flags: "
+            f"`{' '.join(args.extra) or 'defaults'}`.", peak_mb)
 
 
 def write(results, args, provenance, runs_line, peak_mb):
