@@ -76,7 +76,7 @@ def combine(args):
                for tag in args.combine}
     results = [r for s in sources.values() for r in s["results"]]
     peaks = [s["peak_memory_mb_per_run"] for s in sources.values() if s["peak_memory_mb_per_run"]]
-    described = "; ".join(source_line(name, s) for name, s in sources.items())
+    described = "; ".join(f"`{name}` ({s['machine']}, {how_run(s)})" for name, s in sources.items())
     machines = {s["machine"] for s in sources.values()}
     write(results, args, {"machine": machines.pop() if len(machines) == 1 else "several machines, named below",
                           "combined_from": {name: {k: v for k, v in s.items() if k != "results"}
@@ -85,20 +85,19 @@ def combine(args):
     print(open(os.path.join(OUT, f"{args.name}.md")).read())
 
 
-def source_line(name, s):
-    """A finished benchmark's provenance in a few words (benchmarks before session 22 did not record threads)."""
+def how_run(s):
+    """A benchmark's provenance s in a few words (benchmarks before session 22 did not record threads)."""
     threads = f", {s['threads_per_run'] or 'all'} CPU thread(s) each" if "threads_per_run" in s else ""
-    flags = " ".join(s["extra_flags"]) or "defaults"
-    return f"`{name}` ({s['machine']}, {s['jobs']} at a time{threads}, flags `{flags}`)"
+    return f"{s['jobs']} at a time{threads}, flags `{' '.join(s['extra_flags']) or 'defaults'}`"
 
 
 def this_invocation(args):
     """What write() says of runs this invocation made: machine and flags, a line for the table, their peak memory."""
     peak_mb = None if args.reuse else round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
     threads = "1" if args.jobs > 1 else os.environ.get("OMP_NUM_THREADS")  # None: torch's default, every core
-    return ({"machine": machine(), "jobs": args.jobs, "threads_per_run": threads, "extra_flags": args.extra,
-             "reused": args.reuse}, f"Runs: {args.jobs} at a time, {threads or 'all'} CPU thread(s) each; flags: "
-            f"`{' '.join(args.extra) or 'defaults'}`.", peak_mb)
+    provenance = {"machine": machine(), "jobs": args.jobs, "threads_per_run": threads, "extra_flags": args.extra,
+                  "reused": args.reuse}
+    return provenance, f"Runs: {how_run(provenance)}.", peak_mb
 
 
 def write(results, args, provenance, runs_line, peak_mb):
