@@ -1572,16 +1572,18 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
     (``episode_averaged_tvd``), averaged over the teleporters used. Beside it, each with the floor a perfect model
     leaves with as many plans: the TVD per start state averaged over start states, and the TVD of the counts pooled
     over all plans; and ``landings``, the pooled frequencies themselves (which region each teleporter was said to
-    lead to; "None": unreadable), to see where a teleporter's TVD comes from.
+    lead to; "None": unreadable), to see where a teleporter's TVD comes from. ``authors_reading``: the headline with
+    the sentences read as the paper's authors read them (``narrators.read_teleports_as_the_authors``), where a
+    sentence that cannot be read counts only against the teleporters it names.
     """
     rng, gen = eval_generators(seed, cfg.device)
     f = PosteriorFilter(wm, gen)
-    per_start, floor, episodes, returns, examples = [], [], [], [], []
+    per_start, floor, episodes, authors, returns, examples = [], [], [], [], [], []
     for episode in range(cfg.eval_episodes):
         obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)
         f.reset(obs)
         done, ret = False, 0.0
-        episodes.append([])
+        episodes.append([]), authors.append([])
         while not done:
             sentences, readings = sampled_plan_readings(wm, actor, f, cfg.tvd_plans, cfg.horizon, gen)
             tvd = tvd_of_readings(readings)
@@ -1591,6 +1593,7 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
                 if len(examples) < 3:
                     examples.append({"tvd": tvd, "plans": sentences[:5]})
             episodes[-1] += readings
+            authors[-1] += [narrators.read_teleports_as_the_authors(s) for s in sentences]
             for _ in range(cfg.horizon):
                 action = int(actor.sample(f.feat, gen))
                 obs, reward, terminated, truncated, info = env.step(action)
@@ -1603,7 +1606,7 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
     landings = landing_frequencies(readings_all)
     pooled = tvd_of_frequencies(landings)
     averaged = episode_averaged_tvd(episodes)
-    return {"tvd": mean_tvd(averaged), "per_teleporter": averaged,
+    result = {"tvd": mean_tvd(averaged), "per_teleporter": averaged,
             "floor": mean_tvd(episode_averaged_tvd([perfect_readings(r, rng) for r in episodes])),
             "mean_tvd": float(np.mean(per_start)) if per_start else None,
             "floor_tvd": float(np.mean(floor)) if floor else None, "pooled_tvd": mean_tvd(pooled),
@@ -1613,6 +1616,11 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
             "unreadable": sum(r is None for r in readings_all) / max(1, len(readings_all)),
             "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
             "examples": examples}
+    # the same aggregation of the authors' reading, drawn last so that the figures above stay as they were
+    by_authors = episode_averaged_tvd(authors)
+    result["authors_reading"] = {"tvd": mean_tvd(by_authors), "per_teleporter": by_authors,
+                                 "floor": mean_tvd(episode_averaged_tvd([perfect_readings(r, rng) for r in authors]))}
+    return result
 
 def plot_tvd(evals, path, title):
     """The paper's Figure 3, for one run."""
@@ -1628,7 +1636,9 @@ def tvd_summary(final):
     return (f"final TVD {final['tvd']:.3f} (episodes averaged, as the paper's authors; a perfect model with as many "
             f"plans: {final['floor']:.3f}), per start state {final['mean_tvd']:.3f} (perfect: "
             f"{final['floor_tvd']:.3f}), pooled over all plans {final['pooled_tvd']:.3f} (perfect: "
-            f"{final['pooled_floor_tvd']:.3f}), evaluation return {final['return']:.2f}")
+            f"{final['pooled_floor_tvd']:.3f}), evaluation return {final['return']:.2f}"
+            + (f"; read as the paper's authors read sentences {final['authors_reading']['tvd']:.3f}"
+               if final.get("authors_reading", {}).get("tvd") is not None else ""))
 
 # ==== 10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main() ====
 

@@ -913,6 +913,33 @@ def test_reading_teleports_back_from_sentences():
         assert read(garbled) is None
 
 
+def test_reading_teleports_as_the_paper_authors_read_them():
+    read, strict = narrators.read_teleports_as_the_authors, narrators.read_teleports
+    whole = ("i start in the blue room then take the blue teleporter to the purple room then take the right purple "
+             "teleporter to the right corridor and move towards the goal")
+    assert read(whole) == strict(whole) == [("blue", "purple room"), ("right purple", "right corridor")]
+    # what cannot be parsed whole: each named use still read, with no region where none follows
+    assert read("i start in the blue room then take the blue teleporter to the and reach the goal") == [("blue", None)]
+    assert read("i start in the blue room then take the blue teleporter to the blue room the goal") == [
+        ("blue", "blue room")]
+    assert read("i start in the purple room then take the left purple teleporter to the purple roomy") == [
+        ("left purple", None)]
+    assert read("garbled words") == read("i start in the blue room and stay as far from the goal") == []
+
+
+def test_a_sentence_naming_no_teleporter_counts_against_none_in_the_authors_reading():
+    right = "i start in the purple room then take the right purple teleporter to the {} and reach the goal"
+    sentences = [right.format("middle corridor"), right.format("right corridor"), "garbled words", "garbled words"]
+    # read whole, each unreadable sentence is one more outcome of probability 0 for every teleporter used
+    assert S.episode_averaged_tvd([[narrators.read_teleports(s) for s in sentences]]) == {
+        "right purple": pytest.approx(0.5 * (0.25 + 0.25 + 0.5))}
+    authors = [narrators.read_teleports_as_the_authors(s) for s in sentences]
+    assert S.episode_averaged_tvd([authors]) == {"right purple": pytest.approx(0.0)}
+    cut = authors + [narrators.read_teleports_as_the_authors(  # a use with no landing: wrong for that one only
+        "i start in the purple room then take the right purple teleporter to the")]
+    assert S.episode_averaged_tvd([cut]) == {"right purple": pytest.approx(0.5 * (2 * abs(1 / 3 - 1 / 2) + 1 / 3))}
+
+
 def teleport_tvd(sentences):
     return S.tvd_of_readings([narrators.read_teleports(s) for s in sentences])
 
@@ -1073,6 +1100,7 @@ def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoint
     assert [r["env_steps"] for r in evals] == [300, 600]
     assert [r["updates"] for r in train] == [10, 20, 30, 40, 50]  # (600 - 200) / 8 updates, one line per 10
     assert all(0 <= r["return"] <= 1 for r in evals)
+    assert all(set(r["authors_reading"]) == {"tvd", "floor", "per_teleporter"} for r in evals)
     replay = np.load(os.path.join(run_dir, "replay.npz"))  # kept for diagnoses after the fact (--keep-replay)
     assert {"image", "action", "narrator_state", "is_first", "is_terminal"} <= set(replay.files)
     assert replay["is_first"][0] and 200 < len(replay["is_first"]) <= 600 + replay["is_first"].sum()

@@ -33,9 +33,10 @@ def summarise(setting, seed, run):
     evals = run["evals"]
     return {"setting": setting, "seed": seed, "wall_s": run["wall_s"],
             "training_s": round(run["timing"]["explore_s"] + run["timing"]["train_s"]),
-            "final": {k: evals[-1][k] for k in ("tvd", "floor", "per_teleporter", "mean_tvd", "floor_tvd", "pooled_tvd",
-                                                 "pooled_floor_tvd", "return", "success", "unreadable",
-                                                 "pooled_per_teleporter")},
+            "final": {**{k: evals[-1][k] for k in ("tvd", "floor", "per_teleporter", "mean_tvd", "floor_tvd",
+                                                    "pooled_tvd", "pooled_floor_tvd", "return", "success",
+                                                    "unreadable", "pooled_per_teleporter")},
+                      "authors_reading": evals[-1].get("authors_reading")},  # None: a run before session 25
             "plan_bleu4": run["report"]["plan_bleu4"],
             "curve": [{k: r[k] for k in ("env_steps", "tvd", "floor", "mean_tvd", "floor_tvd", "pooled_tvd", "return")}
                       for r in evals]}
@@ -100,6 +101,17 @@ def this_invocation(args):
     return provenance, f"Runs: {how_run(provenance)}.", peak_mb
 
 
+def authors_cell(finals):
+    """The headline with the sentences read as the paper's authors read them: one run's (its floor), or several runs'
+    mean ± std; "-" where a run did not record it (runs before session 25)."""
+    if not all((f.get("authors_reading") or {}).get("tvd") is not None for f in finals):
+        return "-"
+    if len(finals) == 1:
+        return f"{finals[0]['authors_reading']['tvd']:.3f} ({finals[0]['authors_reading']['floor']:.3f})"
+    mean, std = mean_std([f["authors_reading"]["tvd"] for f in finals])
+    return f"{mean:.3f} ± {std:.3f}"
+
+
 def write(results, args, provenance, runs_line, peak_mb):
     """teleport-NAME.{json,png,md}: each run's final evaluation, mean +- std per setting, curves; provenance (machine,
     flags), runs_line and peak_mb (None: not measured) say where the results come from."""
@@ -112,13 +124,14 @@ def write(results, args, provenance, runs_line, peak_mb):
              f"Final evaluation of each run (15 episodes; 30 sampled plans of 15 steps from each start state). "
              f"{runs_line}", "",
              "| setting | seed | TVD (perfect-model floor) | per start state (floor) | pooled (floor) | unreadable | "
-             "eval return | plan BLEU-4 | training time |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "TVD, sentences read as the paper's authors read them (floor) | eval return | plan BLEU-4 | "
+             "training time |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     for r in results:
         f = r["final"]
         lines.append(f"| {r['setting']} | {r['seed']} | {fmt(f['tvd'])} ({fmt(f['floor'])}) | {fmt(f['mean_tvd'])} "
                      f"({fmt(f['floor_tvd'])}) | {fmt(f['pooled_tvd'])} ({fmt(f['pooled_floor_tvd'])}) | "
-                     f"{f['unreadable']:.3f} | "
+                     f"{f['unreadable']:.3f} | {authors_cell([f])} | "
                      f"{f['return']:.2f} | {r['plan_bleu4']:.2f} | {r['training_s']} s |")
     for setting in SETTINGS:
         runs = [r["final"] for r in results if r["setting"] == setting]
@@ -126,7 +139,8 @@ def write(results, args, provenance, runs_line, peak_mb):
             (t, ts), (ret, rs) = mean_std([f["tvd"] for f in runs]), mean_std([f["return"] for f in runs])
             (m, ms), (p, ps) = mean_std([f["mean_tvd"] for f in runs]), mean_std([f["pooled_tvd"] for f in runs])
             lines.append(f"| **{setting}, mean ± std** | {len(runs)} seeds | {t:.3f} ± {ts:.3f} | "
-                         f"{m:.3f} ± {ms:.3f} | {p:.3f} ± {ps:.3f} | | {ret:.2f} ± {rs:.2f} | | |")
+                         f"{m:.3f} ± {ms:.3f} | {p:.3f} ± {ps:.3f} | | {authors_cell(runs)} | {ret:.2f} ± {rs:.2f} "
+                         f"| | |")
     memory = "not measured (reused runs)" if peak_mb is None else f"{peak_mb} MB"
     lines += ["", "- training time: prefill, updates and evaluations, from each run's checkpoint",
               f"- peak memory of a run: {memory}", "", f"![curves]({args.name}.png)"]

@@ -337,8 +337,16 @@ def evaluation_spread(env, wm, actor, cfg, evals):
                                           ([r["tvd"] for r in rows], [r["floor"] for r in rows])]
     teleporters = sorted({t for r in rows for t in r["per_teleporter"]})
     landings = S.mean_landing_frequencies([r["landings"] for r in rows])  # pooled frequencies, mean over evaluations
+    authors = [r["authors_reading"] for r in rows]
+    (a_tvd, a_std), a_floor = [(float(np.mean(v)), float(np.std(v))) for v in
+                               ([a["tvd"] for a in authors], [a["floor"] for a in authors])]
     return {"evals": evals, "tvd": [round(r["tvd"], 3) for r in rows], "tvd_mean": round(tvd, 3),
             "tvd_std": round(tvd_std, 3), "floor_mean": round(floor, 3), "floor_std": round(floor_std, 3),
+            "authors_reading": {"tvd": [round(a["tvd"], 3) for a in authors], "tvd_mean": round(a_tvd, 3),
+                                "tvd_std": round(a_std, 3), "floor_mean": round(a_floor[0], 3),
+                                "per_teleporter_mean": {t: round(float(np.mean([a["per_teleporter"][t] for a in authors
+                                                                               if t in a["per_teleporter"]])), 3)
+                                                        for t in teleporters}},
             "per_teleporter_mean": {t: round(float(np.mean([r["per_teleporter"][t] for r in rows
                                                                if t in r["per_teleporter"]])), 3) for t in teleporters},
             "landings_mean": {t: {o: round(p, 3) for o, p in sorted(landings[t].items(), key=lambda kv: -kv[1])}
@@ -536,12 +544,15 @@ def main():
         lines += ["", f"One final model, {args.evals} more evaluations (15 episodes each, evaluation seeds the run never "
                   "used): how much of a run's headline is the evaluation's luck.", "",
                   "| run | its final evaluation | further evaluations: mean ± std (range) | perfect model: mean ± std | "
-                  "per teleporter (mean) |", "| --- | --- | --- | --- | --- |"]
+                  "per teleporter (mean) | the same, sentences read as the paper's authors read them: mean ± std "
+                  "(perfect model), per teleporter |", "| --- | --- | --- | --- | --- | --- |"]
         for r in results:
-            sp = r["spread"]
+            sp, au = r["spread"], r["spread"]["authors_reading"]
             lines.append(f"| {r['run_dir']} | {r['final_tvd']:.3f} | {sp['tvd_mean']:.3f} ± {sp['tvd_std']:.3f} "
                          f"({min(sp['tvd']):.3f}-{max(sp['tvd']):.3f}) | {sp['floor_mean']:.3f} ± {sp['floor_std']:.3f}"
-                         f" | {', '.join(f'{k} {v:.2f}' for k, v in sp['per_teleporter_mean'].items())} |")
+                         f" | {', '.join(f'{k} {v:.2f}' for k, v in sp['per_teleporter_mean'].items())} | "
+                         f"{au['tvd_mean']:.3f} ± {au['tvd_std']:.3f} ({au['floor_mean']:.3f}), "
+                         f"{', '.join(f'{k} {v:.2f}' for k, v in au['per_teleporter_mean'].items())} |")
         truth = {t: ", ".join(f"{narrators.REGION_OF[cell]} {p:.2f}" for cell, p in targets)
                  for t, (_, _, targets) in envs.TELEPORTERS.items()}
         lines += ["", "Where each teleporter's TVD comes from: the regions its uses were said to lead to (frequencies "
