@@ -1583,7 +1583,8 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
         obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)
         f.reset(obs)
         done, ret = False, 0.0
-        episodes.append([]), authors.append([])
+        episodes.append([])
+        authors.append([])
         while not done:
             sentences, readings = sampled_plan_readings(wm, actor, f, cfg.tvd_plans, cfg.horizon, gen)
             tvd = tvd_of_readings(readings)
@@ -1607,15 +1608,15 @@ def evaluate_tvd(env, wm, actor, cfg: Config, seed):
     pooled = tvd_of_frequencies(landings)
     averaged = episode_averaged_tvd(episodes)
     result = {"tvd": mean_tvd(averaged), "per_teleporter": averaged,
-            "floor": mean_tvd(episode_averaged_tvd([perfect_readings(r, rng) for r in episodes])),
-            "mean_tvd": float(np.mean(per_start)) if per_start else None,
-            "floor_tvd": float(np.mean(floor)) if floor else None, "pooled_tvd": mean_tvd(pooled),
-            "pooled_floor_tvd": mean_tvd(tvd_of_readings(perfect_readings(readings_all, rng))),
-            "pooled_per_teleporter": pooled, "start_states": len(per_start),
-            "landings": {t: {str(o): p for o, p in said.items()} for t, said in landings.items()},
-            "unreadable": sum(r is None for r in readings_all) / max(1, len(readings_all)),
-            "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
-            "examples": examples}
+              "floor": mean_tvd(episode_averaged_tvd([perfect_readings(r, rng) for r in episodes])),
+              "mean_tvd": float(np.mean(per_start)) if per_start else None,
+              "floor_tvd": float(np.mean(floor)) if floor else None, "pooled_tvd": mean_tvd(pooled),
+              "pooled_floor_tvd": mean_tvd(tvd_of_readings(perfect_readings(readings_all, rng))),
+              "pooled_per_teleporter": pooled, "start_states": len(per_start),
+              "landings": {t: {str(o): p for o, p in said.items()} for t, said in landings.items()},
+              "unreadable": sum(r is None for r in readings_all) / max(1, len(readings_all)),
+              "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
+              "examples": examples}
     # the same aggregation of the authors' reading, drawn last so that the figures above stay as they were
     by_authors = episode_averaged_tvd(authors)
     result["authors_reading"] = {"tvd": mean_tvd(by_authors), "per_teleporter": by_authors,
@@ -1637,7 +1638,7 @@ def tvd_summary(final):
             f"plans: {final['floor']:.3f}), per start state {final['mean_tvd']:.3f} (perfect: "
             f"{final['floor_tvd']:.3f}), pooled over all plans {final['pooled_tvd']:.3f} (perfect: "
             f"{final['pooled_floor_tvd']:.3f}), evaluation return {final['return']:.2f}"
-            + (f"; read as the paper's authors read sentences {final['authors_reading']['tvd']:.3f}"
+            + (f"; {final['authors_reading']['tvd']:.3f} with the sentences read as the paper's authors read them"
                if final.get("authors_reading", {}).get("tvd") is not None else ""))
 
 # ==== 10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main() ====

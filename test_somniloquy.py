@@ -979,6 +979,8 @@ def test_tvd_summary_leads_with_the_episode_averaged_tvd():
     assert S.tvd_summary(final) == ("final TVD 0.120 (episodes averaged, as the paper's authors; a perfect model with "
                                     "as many plans: 0.030), per start state 0.200 (perfect: 0.100), pooled over all "
                                     "plans 0.110 (perfect: 0.020), evaluation return 0.87")
+    final["authors_reading"] = {"tvd": 0.09, "floor": 0.03, "per_teleporter": {}}
+    assert S.tvd_summary(final).endswith("return 0.87; 0.090 with the sentences read as the paper's authors read them")
 
 
 def test_actor_critic_ignores_everything_after_a_terminal_state():
