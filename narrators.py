@@ -142,10 +142,12 @@ _TELEPORT_USE_ANYWHERE = re.compile(rf"take the ({'|'.join(TELEPORTERS)}) telepo
 
 
 def read_teleports_as_the_authors(sentence: str):
-    """The paper's authors' reading (their evaluation.py): every "take the T teleporter to" the sentence holds,
-    whatever the rest of it says, with the region named next, or None where no region follows (a wrong outcome
-    of T). A sentence naming no teleporter says nothing about any; read_teleports makes it count against all."""
-    return [(name, region or None) for name, region in _TELEPORT_USE_ANYWHERE.findall(sentence)]
+    """The paper's authors' reading (their evaluation.py): every "take the T teleporter to" that follows T's own
+    room ("the blue room then ..."), whatever the rest of the sentence says, with the region named next, or None
+    where no region follows (a wrong outcome of T). A sentence naming no teleporter says nothing about any;
+    read_teleports makes a sentence that does not parse whole count against all."""
+    return [(m[1], m[2]) for m in _TELEPORT_USE_ANYWHERE.finditer(sentence)
+            if sentence[:m.start()].endswith(f"the {TELEPORTERS[m[1]][1]} room then ")]
 
 
 # ---------------------------------------------------------------------------------------------------------

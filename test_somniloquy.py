@@ -925,6 +925,8 @@ def test_reading_teleports_as_the_paper_authors_read_them():
     assert read("i start in the purple room then take the left purple teleporter to the purple roomy") == [
         ("left purple", None)]
     assert read("garbled words") == read("i start in the blue room and stay as far from the goal") == []
+    assert read("i start in the middle corridor then take the blue teleporter to the green room and reach the goal") \
+        == []  # a use from outside the teleporter's room: the authors' code does not count it
 
 
 def test_a_sentence_naming_no_teleporter_counts_against_none_in_the_authors_reading():
