@@ -36,7 +36,7 @@ def summarise(setting, seed, run):
             "final": {**{k: evals[-1][k] for k in ("tvd", "floor", "per_teleporter", "mean_tvd", "floor_tvd",
                                                     "pooled_tvd", "pooled_floor_tvd", "return", "success",
                                                     "unreadable", "pooled_per_teleporter")},
-                      "authors_reading": evals[-1].get("authors_reading")},  # None: a run before session 25
+                      "authors_reading": evals[-1].get("authors_reading")},  # None: a run before session 24
             "plan_bleu4": run["report"]["plan_bleu4"],
             "curve": [{k: r[k] for k in ("env_steps", "tvd", "floor", "mean_tvd", "floor_tvd", "pooled_tvd", "return")}
                       for r in evals]}
@@ -103,7 +103,7 @@ def this_invocation(args):
 
 def authors_cell(finals):
     """The headline with the sentences read as the paper's authors read them: one run's (its floor), or several runs'
-    mean ± std; "-" where a run did not record it (runs before session 25)."""
+    mean ± std; "-" where a run did not record it (runs before session 24)."""
     if not all((f.get("authors_reading") or {}).get("tvd") is not None for f in finals):
         return "-"
     if len(finals) == 1:
