@@ -327,28 +327,27 @@ def landing_fit(env, wm, actor, replay=None):
     return out
 
 
+def spread_of(rows, teleporters):
+    """One reading's headline over further evaluations: each figure, their mean ± std, the perfect model's mean and
+    each teleporter's mean."""
+    tvds = [r["tvd"] for r in rows]
+    return {"tvd": [round(v, 3) for v in tvds], "tvd_mean": round(float(np.mean(tvds)), 3),
+            "tvd_std": round(float(np.std(tvds)), 3), "floor_mean": round(float(np.mean([r["floor"] for r in rows])), 3),
+            "per_teleporter_mean": {t: round(float(np.mean([r["per_teleporter"][t] for r in rows
+                                                               if t in r["per_teleporter"]])), 3) for t in teleporters}}
+
+
 @torch.no_grad()
 def evaluation_spread(env, wm, actor, cfg, evals):
     """The final model's headline TVD over ``evals`` further evaluations (the evaluator of the run, 15 episodes, with
     evaluation seeds the run never used): how far one evaluation's figure moves for one fixed model, beside how far
-    a perfect model's moves (its floor)."""
+    a perfect model's moves (its floor); the same with the sentences read as the paper's authors read them."""
     rows = [S.evaluate_tvd(env, wm, actor, cfg, seed=(cfg.seed, 3, i)) for i in range(evals)]
-    (tvd, tvd_std), (floor, floor_std) = [(float(np.mean(v)), float(np.std(v))) for v in
-                                          ([r["tvd"] for r in rows], [r["floor"] for r in rows])]
     teleporters = sorted({t for r in rows for t in r["per_teleporter"]})
     landings = S.mean_landing_frequencies([r["landings"] for r in rows])  # pooled frequencies, mean over evaluations
-    authors = [r["authors_reading"] for r in rows]
-    (a_tvd, a_std), a_floor = [(float(np.mean(v)), float(np.std(v))) for v in
-                               ([a["tvd"] for a in authors], [a["floor"] for a in authors])]
-    return {"evals": evals, "tvd": [round(r["tvd"], 3) for r in rows], "tvd_mean": round(tvd, 3),
-            "tvd_std": round(tvd_std, 3), "floor_mean": round(floor, 3), "floor_std": round(floor_std, 3),
-            "authors_reading": {"tvd": [round(a["tvd"], 3) for a in authors], "tvd_mean": round(a_tvd, 3),
-                                "tvd_std": round(a_std, 3), "floor_mean": round(a_floor[0], 3),
-                                "per_teleporter_mean": {t: round(float(np.mean([a["per_teleporter"][t] for a in authors
-                                                                               if t in a["per_teleporter"]])), 3)
-                                                        for t in teleporters}},
-            "per_teleporter_mean": {t: round(float(np.mean([r["per_teleporter"][t] for r in rows
-                                                               if t in r["per_teleporter"]])), 3) for t in teleporters},
+    return {"evals": evals, **spread_of(rows, teleporters),
+            "floor_std": round(float(np.std([r["floor"] for r in rows])), 3),
+            "authors_reading": spread_of([r["authors_reading"] for r in rows], teleporters),
             "landings_mean": {t: {o: round(p, 3) for o, p in sorted(landings[t].items(), key=lambda kv: -kv[1])}
                               for t in teleporters}}
 
