@@ -1118,6 +1118,31 @@ def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoint
         assert refused.returncode == 2 and "--env" in refused.stderr and "Traceback" not in refused.stderr
 
 
+def test_the_fixed_replay_test_grows_the_replay_as_the_online_run_grew_it(tmp_path, monkeypatch):
+    """benchmark/teleport_replay.py retrains on a finished run's replay.npz: its update u must see exactly the
+    episodes the online run's update u saw, at the same env step (the relaxation's clock)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "benchmark"))
+    import teleport_replay
+    seen, update = [], S.Run.update
+
+    def recording(run):
+        seen.append((run.step, int(run.replay.flat["is_first"].sum())))
+        return update(run)
+
+    monkeypatch.setattr(S.Run, "update", recording)
+    torch.manual_seed(0)
+    cfg = tiny_config(*TINY_TELEPORT)
+    S.train(cfg, S.ENVS["teleport"], str(tmp_path))
+    replay = np.load(tmp_path / "replay.npz")
+    due, arrivals = teleport_replay.arrival_schedule(replay["is_first"], cfg)
+    assert len(seen) == 50 and len({n for _, n in seen}) > 2  # episodes did arrive during training
+    assert list(zip(due.tolist(), arrivals.tolist())) == seen
+    # an episode that ends at an update's own step went in before that update (act, then update)
+    ends_at_first_update = np.zeros(201 + 9 + 13, bool)  # the prefill's 200 steps, then 8 steps, then 12
+    ends_at_first_update[[0, 201, 210]] = True
+    assert teleport_replay.arrival_schedule(ends_at_first_update, cfg)[1][:2].tolist() == [2, 2]
+
+
 def test_teleporter_terminates_only_at_the_goal_and_the_replay_says_so():
     env = envs.make_env("teleport")
     env.reset(seed=0)

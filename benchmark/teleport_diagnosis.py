@@ -301,8 +301,10 @@ def landing_fit(env, wm, actor, replay=None):
     the mean TVD of a state's odds from the truth (``per_state_error``; ``perfect_error``: a perfect prior's, from
     as many samples) measures its miscalibration. The prior's probability of the landing that did happen
     (``p_actual``) above the truth's (1/2 or 1/3) on the replay, and not held out, says it memorised its data's draws.
-    Returns {teleporter: {"held_out": ..., "replay": ...}}."""
-    sets = {"held_out": held_out_uses(env, wm, actor), **({"replay": replay_uses(wm, replay)} if replay else {})}
+    Returns {teleporter: {"held_out": ..., "replay": ...}}; without an ``actor`` (a world model trained on a fixed
+    replay), the replay's only."""
+    sets = {**({"held_out": held_out_uses(env, wm, actor)} if actor is not None else {}),
+            **({"replay": replay_uses(wm, replay)} if replay else {})}
     out = {}
     for i, (name, (_, _, targets)) in enumerate(envs.TELEPORTERS.items()):
         truth = np.array([p for _, p in targets])
