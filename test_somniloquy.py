@@ -1120,13 +1120,14 @@ def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoint
 
 def test_the_fixed_replay_test_grows_the_replay_as_the_online_run_grew_it(tmp_path, monkeypatch):
     """benchmark/teleport_replay.py retrains on a finished run's replay.npz: its update u must see exactly the
-    episodes the online run's update u saw, at the same env step (the relaxation's clock)."""
+    episodes the online run's update u saw, at the same env step (the relaxation's clock), and draw its very batch
+    (the replay generator in the same state)."""
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "benchmark"))
     import teleport_replay
     seen, update = [], S.Run.update
 
     def recording(run):
-        seen.append((run.step, int(run.replay.flat["is_first"].sum())))
+        seen.append((run.step, int(run.replay.flat["is_first"].sum()), str(run.rng.bit_generator.state)))
         return update(run)
 
     monkeypatch.setattr(S.Run, "update", recording)
@@ -1135,8 +1136,17 @@ def test_the_fixed_replay_test_grows_the_replay_as_the_online_run_grew_it(tmp_pa
     S.train(cfg, S.ENVS["teleport"], str(tmp_path))
     replay = np.load(tmp_path / "replay.npz")
     due, arrivals = teleport_replay.arrival_schedule(replay["is_first"], cfg)
-    assert len(seen) == 50 and len({n for _, n in seen}) > 2  # episodes did arrive during training
-    assert list(zip(due.tolist(), arrivals.tolist())) == seen
+    assert len(seen) == 50 and len({n for _, n, _ in seen}) > 2  # episodes did arrive during training
+    assert list(zip(due.tolist(), arrivals.tolist())) == [(step, n) for step, n, _ in seen]
+    drawn, train_step = [], S.train_step
+
+    def replaying(wm, opt, replay, narrate, cfg, rng, relax):
+        drawn.append(str(rng.bit_generator.state))
+        return train_step(wm, opt, replay, narrate, cfg, rng, relax)
+
+    monkeypatch.setattr(S, "train_step", replaying)
+    teleport_replay.retrain(dict(replay), cfg, str(tmp_path / "retrained.pt"))
+    assert drawn == [state for _, _, state in seen]
     # an episode that ends at an update's own step went in before that update (act, then update)
     ends_at_first_update = np.zeros(201 + 9 + 13, bool)  # the prefill's 200 steps, then 8 steps, then 12
     ends_at_first_update[[0, 201, 210]] = True

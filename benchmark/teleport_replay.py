@@ -4,9 +4,13 @@ the route the policy took (how often, and from where, its replay holds that tele
 Online, the two are tangled: a run with another --beta-trans also acts differently, so its replay differs. Here the
 data is held fixed. The world model + translator of a finished teleporter run is trained again from scratch on that
 run's own replay (the replay.npz it saved), the replay growing as it grew online: update u sees the episodes that had
-ended by env step prefill + u * train_every, as update u of the online run did, with the run's settings and seed
-except the weights given (``--beta-trans``). The actor-critic is left out: it never trains the world model (its
-losses stay in imagination), only chooses the data, and the data is fixed here.
+ended by its env step, as update u of the online run did, with the run's settings and seed except the weights given
+(``--beta-trans``). The replay's generator is advanced past the prefill's random actions, so every update draws the
+online run's very batch and windows; only torch's draws (latent samples, dropout) differ, as the online run also
+spent them on acting and imagining. So a model retrained at the run's own weight is the control: how far it lands
+from the online model is what chance alone moves. The actor-critic is left out: it never trains the world model (its
+losses stay in imagination, its features detached), only chooses the data, and the data is fixed here. A run that
+was interrupted and resumed cannot be replayed exactly (the episode cut at the checkpoint arrived one update late).
 
 Each model, and the run's own online one beside them, is then scored where the collapse shows, with the diagnosis's
 own measures (``teleport_diagnosis.py``): for each teleporter, at the uses in the replay, the KL from each landing's
@@ -15,7 +19,8 @@ is a mix) and the prior weight nearest it (``landing_fit``); and one imagined st
 prior's samples typical of a true outcome (``coherence``, perfect prior 0.95).
 
 Writes benchmark/results/teleport_replay[-TAG].{json,md}; the models go in runs/benchmark-teleport-replay[-TAG]/, and a
-finished one is reused, so two processes (one thread each) can train disjoint parts and a last call collects all.
+finished one is reused, so two processes (OMP_NUM_THREADS=1 each) can train disjoint parts and a last call collects
+all.
 Run from the repository root after benchmark/teleport.py:
     python benchmark/teleport_replay.py RUN_DIR [RUN_DIR ...] [--beta-trans 10 1] [--tag TAG] [--collect]
 """
@@ -39,7 +44,8 @@ from teleport_diagnosis import OUT, coherence, before_teleporter, landing_fit, l
 
 
 def arrival_schedule(is_first, cfg):
-    """How the replay grew online: for each update u = 1 .. total, the number of the replay's episodes that had
+    """How the replay grew online (a run never resumed): for each update u = 1 .. total, the number of the replay's
+    episodes that had
     ended by its env step (prefill // train_every + u) * train_every (``train``: an update is due at every
     train_every-th env step, after that step's episode, if it ended, went in). An episode of n rows took n - 1 env
     steps (row 0 is its x_0); the prefill's last episode was cut at the prefill, and the episode in progress at the
@@ -47,6 +53,8 @@ def arrival_schedule(is_first, cfg):
     (total,) each."""
     starts = np.flatnonzero(is_first)  # (E,)
     ended_at = np.cumsum(np.diff(np.append(starts, len(is_first))) - 1)  # (E,) env step each episode ended at
+    if not (len(is_first) and is_first[0] and cfg.prefill in ended_at and ended_at[-1] <= cfg.env_steps):
+        raise ValueError(f"this replay is not one of a run with --prefill {cfg.prefill} --env-steps {cfg.env_steps}")
     total = cfg.env_steps // cfg.train_every - cfg.prefill // cfg.train_every
     due = (cfg.prefill // cfg.train_every + np.arange(1, total + 1)) * cfg.train_every  # (total,) env steps
     return due, np.searchsorted(ended_at, due, side="right")
@@ -59,6 +67,8 @@ def retrain(replay, cfg, path):
     spec, env = S.ENVS["teleport"], envs.make_env("teleport")
     torch.manual_seed(cfg.seed)
     wm, rng, buffer = S.make_world_model(spec, env, cfg), np.random.default_rng(cfg.seed), S.Replay()
+    for _ in range(cfg.prefill):  # the prefill's actions, drawn one at a time as explore drew them
+        rng.integers(env.action_space.n)
     opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8, fused=True)
     starts = np.append(np.flatnonzero(replay["is_first"]), len(replay["is_first"]))  # (E+1,)
     added, start, losses = 0, time.time(), []
@@ -68,8 +78,8 @@ def retrain(replay, cfg, path):
         for e in range(added, arrived):
             buffer.add_episode({k: v[starts[e]:starts[e + 1]] for k, v in replay.items()})
         added = arrived
-        metrics, _, _ = S.train_step(wm, opt, buffer, spec.narrate, cfg, rng, S.relaxation(cfg, env_step))
-        losses.append({k: float(v) for k, v in metrics.items() if k in ("loss/trans", "loss/dyn", "loss/pred")})
+        metrics, _, _ = S.train_step(wm, opt, buffer, spec.narrate, cfg, rng, S.relaxation(cfg, int(env_step)))
+        losses.append({k: float(metrics[k].detach()) for k in ("loss/pred", "loss/dyn", "loss/trans")})
     seconds = time.time() - start
     final = {k: round(float(np.mean([row[k] for row in losses[-50:]])), 3) for k in losses[-1]}  # last 50 updates
     ckpt = {"settings": {k: getattr(cfg, k) for k in S.ONLINE_KEYS}, "state_dict": wm.state_dict(),
@@ -79,7 +89,7 @@ def retrain(replay, cfg, path):
 
 
 @torch.no_grad()
-def collapse(wm, cfg, replay, plans=600):
+def collapse(wm, replay, plans=600):
     """Where each teleporter's components stand: its replay uses' component fit, and one imagined step's typical
     share. Returns {teleporter: {...}}."""
     env = envs.make_env("teleport")
@@ -108,6 +118,7 @@ def main():
     parser.add_argument("--collect", action="store_true", help="train nothing: score the models already trained and "
                         "write the results (a model not yet trained is an error)")
     args = parser.parse_args()
+    args.run_dirs = list(dict.fromkeys(args.run_dirs))  # each run once
     missing = [f"{d}/{f}" for d in args.run_dirs for f in ("somniloquy.pt", "replay.npz")
                if not os.path.isfile(os.path.join(d, f))]
     if missing:
@@ -121,11 +132,24 @@ def main():
         absent = [path for _, _, path in jobs if not os.path.isfile(path)]
         if absent:
             parser.error("--collect: not trained yet: " + ", ".join(absent))
-    results = []
+    runs = {}  # every input checked before anything trains
     for run_dir in args.run_dirs:
-        online, ckpt, cfg = load(os.path.join(run_dir, "somniloquy.pt"))
-        replay = dict(np.load(os.path.join(run_dir, "replay.npz")))
-        rows = [{"model": "online", "beta_trans": cfg.beta_trans, "collapse": collapse(online, cfg, replay)}]
+        try:
+            online, _, cfg = load(os.path.join(run_dir, "somniloquy.pt"))
+            replay = dict(np.load(os.path.join(run_dir, "replay.npz")))
+            arrival_schedule(replay["is_first"], cfg)
+        except (S.CheckpointMismatch, ValueError, KeyError) as e:
+            parser.error(f"{run_dir}: {e}")
+        runs[run_dir] = online, cfg, replay
+    for d, beta, path in jobs:  # a model kept from an earlier call must be the one this call asks for
+        if os.path.isfile(path):
+            diff = S.settings_diff(S.read_checkpoint(path, "cpu")["settings"],
+                                   dataclasses.replace(runs[d][1], beta_trans=beta), S.ONLINE_KEYS)
+            if diff:
+                parser.error(f"{path} was trained with other settings ({', '.join(diff)}): remove it or pass --tag")
+    results = []
+    for run_dir, (online, cfg, replay) in runs.items():
+        rows = [{"model": "online", "beta_trans": cfg.beta_trans, "collapse": collapse(online, replay)}]
         for d, beta, path in jobs:
             if d != run_dir:
                 continue
@@ -135,7 +159,7 @@ def main():
                 os.makedirs(os.path.dirname(path), exist_ok=True)
                 wm, saved = retrain(replay, dataclasses.replace(cfg, beta_trans=beta), path)
             rows.append({"model": "fixed replay", "beta_trans": beta, "path": path,
-                         **{k: saved[k] for k in ("losses", "train_s", "threads")}, "collapse": collapse(wm, cfg, replay)})
+                         **{k: saved[k] for k in ("losses", "train_s", "threads")}, "collapse": collapse(wm, replay)})
         results.append({"run_dir": run_dir, "seed": cfg.seed, "rows": rows})
     os.makedirs(OUT, exist_ok=True)
     json.dump(results, open(os.path.join(OUT, name + ".json"), "w"), indent=2)
