@@ -45,11 +45,10 @@ from teleport_diagnosis import OUT, coherence, before_teleporter, landing_fit, l
 
 def arrival_schedule(is_first, cfg):
     """How the replay grew online (a run never resumed): for each update u = 1 .. total, the number of the replay's
-    episodes that had
-    ended by its env step (prefill // train_every + u) * train_every (``train``: an update is due at every
-    train_every-th env step, after that step's episode, if it ended, went in). An episode of n rows took n - 1 env
-    steps (row 0 is its x_0); the prefill's last episode was cut at the prefill, and the episode in progress at the
-    end is not in the replay. is_first (N,) the replay's flags. Returns each update's env step and episode count,
+    episodes that had ended by its env step (prefill // train_every + u) * train_every (``train``: an update is due at
+    every train_every-th env step, after that step's episode, if it ended, went in). An episode of n rows took n - 1
+    env steps (row 0 is its x_0); the prefill's last episode was cut at the prefill, and the episode in progress at
+    the end is not in the replay. is_first (N,) the replay's flags. Returns each update's env step and episode count,
     (total,) each."""
     starts = np.flatnonzero(is_first)  # (E,)
     ended_at = np.cumsum(np.diff(np.append(starts, len(is_first))) - 1)  # (E,) env step each episode ended at
