@@ -1153,6 +1153,19 @@ def test_the_fixed_replay_test_grows_the_replay_as_the_online_run_grew_it(tmp_pa
     assert teleport_replay.arrival_schedule(ends_at_first_update, cfg)[1][:2].tolist() == [2, 2]
 
 
+def test_the_diagnosis_views_the_teleporters_grid_even_in_an_env_never_reset():
+    """teleport_diagnosis.pose_views draws the landing views from the env's grid, which MiniGrid builds at the first
+    reset: before it, every view was of an empty room (the fixed-replay test scored its models that way once)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "benchmark"))
+    import teleport_diagnosis
+    fresh, used, poses = envs.make_env("teleport"), envs.make_env("teleport"), torch.tensor([0, 3])
+    used.reset(seed=3)
+    for name in envs.TELEPORTERS:
+        for a, b in zip(teleport_diagnosis.pose_views(fresh, poses, name), teleport_diagnosis.pose_views(used, poses,
+                                                                                                          name)):
+            assert all(torch.equal(a[k], b[k]) for k in a), name
+
+
 def test_teleporter_terminates_only_at_the_goal_and_the_replay_says_so():
     env = envs.make_env("teleport")
     env.reset(seed=0)

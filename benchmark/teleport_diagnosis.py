@@ -212,6 +212,7 @@ def every_teleporter(env, wm, cfg, plans):
 def pose_views(env, poses, name):
     """For each landing of teleporter ``name``, the observation there of an agent facing each of ``poses``' directions
     (n,) (the grid is static; a teleport keeps the direction), batched: a list over the landings of (n, 1, ...)."""
+    env.reset(seed=0)  # MiniGrid builds the grid at the first reset: before it, every view is of an empty room
     u, views = env.env.unwrapped, []
     for cell, _ in envs.TELEPORTERS[name][2]:
         per_pose = []
