@@ -59,13 +59,16 @@ def arrival_schedule(is_first, cfg):
     return due, np.searchsorted(ended_at, due, side="right")
 
 
-def retrain(replay, cfg, path):
+def retrain(replay, cfg, path, draw_seed=None):
     """Algorithm 1's world-model + translator updates (lines 9-20) on a fixed replay, grown as it grew online; the
-    model saved at ``path`` as a run's final checkpoint (without an actor), with its final losses and time. Returns
-    (model, checkpoint)."""
+    model saved at ``path`` as a run's final checkpoint (without an actor), with its final losses and time.
+    ``draw_seed``: reseed torch once the model is built, so that only its draws (latent samples, dropout) change, not
+    the initial weights nor the batches. Returns (model, checkpoint)."""
     spec, env = S.ENVS["teleport"], envs.make_env("teleport")
     torch.manual_seed(cfg.seed)
     wm, rng, buffer = S.make_world_model(spec, env, cfg), np.random.default_rng(cfg.seed), S.Replay()
+    if draw_seed is not None:
+        torch.manual_seed(draw_seed)
     for _ in range(cfg.prefill):  # the prefill's actions, drawn one at a time as explore drew them
         rng.integers(env.action_space.n)
     opt = torch.optim.Adam(wm.parameters(), lr=cfg.wm_lr, eps=1e-8, fused=True)
@@ -101,6 +104,10 @@ def collapse(wm, replay, plans=600):
     return out
 
 
+def label(row):
+    return row["model"] + ("" if row.get("draw_seed") is None else f", torch's draws seeded {row['draw_seed']}")
+
+
 def load(path):
     wm, ckpt, cfg = S.load_world_model(path, S.parse_config(["--env", "teleport"]), S.ENVS["teleport"], adopt=True,
                                        keys=S.ONLINE_KEYS)
@@ -113,6 +120,9 @@ def main():
                         "replay.npz (benchmark/teleport.py keeps both)")
     parser.add_argument("--beta-trans", type=float, nargs="+", default=[10.0, 1.0],
                         help="translation weights to train with on each run's replay")
+    parser.add_argument("--draw-seeds", type=int, nargs="+", default=[None], help="torch's seed once each model is "
+                        "built (its latent samples and dropout; the same initial weights and batches): several give "
+                        "how far chance alone moves a model (default: the run's own, as online)")
     parser.add_argument("--tag", default="", help="its own models and result files")
     parser.add_argument("--collect", action="store_true", help="train nothing: score the models already trained and "
                         "write the results (a model not yet trained is an error)")
@@ -124,11 +134,12 @@ def main():
         parser.error("no such file: " + ", ".join(missing) + " (a run of benchmark/teleport.py saves both)")
     name = "teleport_replay" + (f"-{args.tag}" if args.tag else "")
     root = os.path.join("runs", "benchmark-" + name.replace("_", "-"))
-    jobs = [(d, b, os.path.join(root, f"{os.path.basename(os.path.dirname(os.path.abspath(d)))}-"
-                                      f"{os.path.basename(os.path.abspath(d))}-btrans{b:g}", "somniloquy.pt"))
-            for d in args.run_dirs for b in args.beta_trans]  # (run, weight, the model's checkpoint)
+    jobs = [(d, b, draws, os.path.join(root, f"{os.path.basename(os.path.dirname(os.path.abspath(d)))}-"
+                                             f"{os.path.basename(os.path.abspath(d))}-btrans{b:g}"
+                                             + ("" if draws is None else f"-draws{draws}"), "somniloquy.pt"))
+            for d in args.run_dirs for b in args.beta_trans for draws in args.draw_seeds]  # the model's checkpoint last
     if args.collect:
-        absent = [path for _, _, path in jobs if not os.path.isfile(path)]
+        absent = [path for *_, path in jobs if not os.path.isfile(path)]
         if absent:
             parser.error("--collect: not trained yet: " + ", ".join(absent))
     runs = {}  # every input checked before anything trains
@@ -140,7 +151,7 @@ def main():
         except (S.CheckpointMismatch, ValueError, KeyError) as e:
             parser.error(f"{run_dir}: {e}")
         runs[run_dir] = online, cfg, replay
-    for d, beta, path in jobs:  # a model kept from an earlier call must be the one this call asks for
+    for d, beta, _, path in jobs:  # a model kept from an earlier call must be the one this call asks for
         if os.path.isfile(path):
             diff = S.settings_diff(S.read_checkpoint(path, "cpu")["settings"],
                                    dataclasses.replace(runs[d][1], beta_trans=beta), S.ONLINE_KEYS)
@@ -149,15 +160,15 @@ def main():
     results = []
     for run_dir, (online, cfg, replay) in runs.items():
         rows = [{"model": "online", "beta_trans": cfg.beta_trans, "collapse": collapse(online, replay)}]
-        for d, beta, path in jobs:
+        for d, beta, draws, path in jobs:
             if d != run_dir:
                 continue
             if os.path.isfile(path):
                 wm, saved, _ = load(path)
             else:
                 os.makedirs(os.path.dirname(path), exist_ok=True)
-                wm, saved = retrain(replay, dataclasses.replace(cfg, beta_trans=beta), path)
-            rows.append({"model": "fixed replay", "beta_trans": beta, "path": path,
+                wm, saved = retrain(replay, dataclasses.replace(cfg, beta_trans=beta), path, draws)
+            rows.append({"model": "fixed replay", "beta_trans": beta, "draw_seed": draws, "path": path,
                          **{k: saved[k] for k in ("losses", "train_s", "threads")}, "collapse": collapse(wm, replay)})
         results.append({"run_dir": run_dir, "seed": cfg.seed, "rows": rows})
     os.makedirs(OUT, exist_ok=True)
@@ -173,16 +184,16 @@ def main():
     for r in results:
         for row in r["rows"]:
             for t, c in row["collapse"].items():
-                lines.append(f"| {r['run_dir']} | {row['model']} | {row['beta_trans']:g} | {t} | {c['uses']} | "
+                lines.append(f"| {r['run_dir']} | {label(row)} | {row['beta_trans']:g} | {t} | {c['uses']} | "
                              + (f"{', '.join(f'{k:.1f}' for k in c['best_component_kl'])} | "
                                 f"{', '.join(f'{w:.2f}' for w in c['component_weight'])} | " if c["uses"] else " | | ")
                              + f"{c['typical']:.3f} ("
                              + ", ".join(f"{k} {v:.3f}" for k, v in c["typical_per_outcome"].items()) + ") |")
-    lines += ["", "| replay of | beta_trans | final losses (mean of the last 50 updates) | training s | threads |",
+    lines += ["", "| replay of | model, beta_trans | final losses (mean of the last 50 updates) | training s | threads |",
               "| --- | --- | --- | --- | --- |"]
     for r in results:
         for row in r["rows"][1:]:
-            lines.append(f"| {r['run_dir']} | {row['beta_trans']:g} | "
+            lines.append(f"| {r['run_dir']} | {label(row)}, {row['beta_trans']:g} | "
                          + ", ".join(f"{k} {v:.3f}" for k, v in row["losses"].items())
                          + f" | {row['train_s']} | {row['threads']} |")
     open(os.path.join(OUT, name + ".md"), "w").write("\n".join(lines) + "\n")
