@@ -21,7 +21,7 @@ A run killed part-way goes on from its last checkpoint when started again with t
 Shape letters in comments (one meaning each):
     B batch of sequences   T steps of a replayed chunk   L steps of an imagined rollout   A actions
     S stochastic groups    K classes per group   D deter (size of h)   F feat = D + S*K   E embedding
-    C components of the prior (1 unless --prior-components)   H hidden units of --prior-autoregressive
+    C components of the optional mixture prior (--prior-components)
     W translation windows  M latent steps of a window   N tokens of a sentence   V vocabulary
     d translator width     nh attention heads    R, P decoding grid: P sentences for each of R latent rows
 
@@ -37,6 +37,7 @@ method, 10-11 run it):
     9. Evaluators (Section 6.1): held-out windows, real success, plans vs execution (Crafter, AI2THOR), TVD
    10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main()
    11. Plumbing: metric rows, plots, checkpoints
+   12. Beyond the paper (optional, --prior-components): a mixture prior for coherent stochastic outcomes
 """
 
 import argparse
@@ -75,16 +76,13 @@ def flag(default, help_text, saved=False, **kw):
 
 
 ENV_DEFAULTS = {"babyai": {"horizon": 31, "eval_episodes": 10},  # a flag given always wins
-                # issue 11: a mixture for coherent landings; every component learns early, sharpens later
-                "teleport": {"horizon": 15, "eval_episodes": 15, "prior_components": 4, "relaxed_wta": 0.05,
-                             "relaxed_wta_steps": 20_000, "nonsaturating_prior": True, "keep_replay": True},
-                # windows up to 16 cut a 16 x 64 chunk into ~130: the translator trains on nearly all of them (the
-                # authors' 64 windows of 16 cover the whole batch); 48 left 63% of the batch untranslated (issue 10)
+                "teleport": {"horizon": 15, "eval_episodes": 15},
+                # windows up to 16 cut a 16 x 64 chunk into ~130: the translator trains on nearly all of them, as the
+                # paper authors' 64 windows of 16 cover their whole batch
                 "crafter": {"horizon": 15, "eval_episodes": 15, "window": 16, "trans_windows": 128,
                             "eval_steps": 10_000},
                 "thor": {"horizon": 15, "eval_episodes": 15, "window": 16, "trans_windows": 128, "eval_steps": 10_000}}
 PER_ENV = {k for defaults in ENV_DEFAULTS.values() for k in defaults}
-MIXTURE_DEFAULTS = ("prior_components", "relaxed_wta", "relaxed_wta_steps", "nonsaturating_prior")
 # --scale paper: DreamerV3's "L" model size (its 2023 paper, ~77M parameters) at the paper's train ratio 512 and
 # 1M env steps, with the translator of the paper's authors; for a GPU. Their own Crafter runs used ~100M
 # parameters with a block-diagonal GRU (deter 6144), which the plain GRU here does not have. A flag given wins.
@@ -128,26 +126,9 @@ class Config:
     cnn_depth: int = flag(8, "crafter, thor: channels of the first convolution (doubling down to 4x4)", True)
     unimix: float = flag(0.01, "uniform mix into prior and posterior probabilities", True)
     free_bits: float = flag(1.0, "KL free bits (nats, on the KL summed over groups)", True)
-    free_bits_dyn: float = flag(None, "free bits of the dynamics term alone; None: those of --free-bits", True)
-    free_bits_on: str = flag("mixture", "what the dynamics term's free bits clip, with --prior-components > 1: the "
-                             "mixture's whole KL, or its latent groups' part only, so that the outcome weights p(c|h) "
-                             "always learn (the same for one component)", True, choices=["mixture", "groups"])
-    prior_components: int = flag(1, "components C of the prior p(z'|h): 1 is DreamerV3's S independent groups; more "
-                                 "draw an outcome component c ~ p(c|h) first, then the groups given h and c (teleport 4, "
-                                 "else 1)", True)
-    relaxed_wta: float = flag(0.0, "with --prior-components > 1: share of the dynamics term's responsibilities spread "
-                              "evenly over the components, so that every component learns, not only the nearest "
-                              "(relaxed winner-takes-all; 0: the tightest bound)", True)
-    relaxed_wta_steps: int = flag(0, "with --relaxed-wta: the share decays linearly to 0 by this env step, so that the "
-                                  "components, once each has found an outcome, sharpen under the tightest bound "
-                                  "(0: it stays)", True)
-    nonsaturating_prior: bool = flag(False, "the prior's logits and weights learn by the gradient of their raw "
-                                     "log-softmax, not of the 1%%-mixed probabilities, which vanishes on a class the "
-                                     "prior gives ~0 (a mixture's component then never moves there); values unchanged",
-                                     True)
-    prior_autoregressive: int = flag(0, "hidden units of an autoregressive prior p(z'|h) = prod_s p(z'_s|h, z'_<s), "
-                                     "which samples any joint outcome group by group (a masked MLP beside the prior "
-                                     "net; in place of a mixture: --prior-components 1 unless given); 0: none", True)
+    prior_components: int = flag(1, "components C of the prior p(z'|h): 1 is DreamerV3's S independent groups (the "
+                                 "paper's); more is the optional mixture prior, which draws one outcome c ~ p(c|h) "
+                                 "first, then the groups given h and c", True)
     beta_pred: float = flag(1.0, "weight of the prediction (reconstruction, reward, continue) loss", True)
     beta_dyn: float = flag(0.5, "weight of KL(sg(post) || prior)", True)
     beta_rep: float = flag(0.1, "weight of KL(post || sg(prior))", True)
@@ -191,8 +172,6 @@ class Config:
                             "ratio = batch * seq-len / train-every replayed steps per env step)", True)
     eval_steps: int = flag(5_000, "online: env steps between evaluations (crafter, thor 10000)")
     tvd_plans: int = flag(30, "teleport: plans with sampled latents drawn from each start state")
-    keep_replay: bool = flag(False, "online: save the replay as replay.npz when the run finishes, for diagnoses "
-                             "after the fact (teleport on: under 1 MB; off elsewhere: image observations are large)")
     log_every: int = flag(50, "updates between metric lines")
 
 
@@ -213,25 +192,13 @@ def parse_config(argv=None) -> Config:
         parser.add_argument(name, default=None, help=f"{f.metadata['help']} (default: {shown})", **kw)
     given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}  # None: not given
     preset = PAPER_SCALE if given.get("scale") == "paper" else {}
-    env_defaults = dict(ENV_DEFAULTS[given.get("env", Config.env)])
-    # another prior replaces the teleporter's mixture, and the mixture's training goes with it
-    if given.get("prior_autoregressive") or given.get("prior_components") == 1:
-        for k in MIXTURE_DEFAULTS:
-            env_defaults.pop(k, None)
-    cfg = Config(**{**env_defaults, **preset, **given})
+    cfg = Config(**{**ENV_DEFAULTS[given.get("env", Config.env)], **preset, **given})
     for f in dataclasses.fields(Config):  # every count is positive
-        if f.type is int and f.name not in ("seed", "layout_seed", "world_seed", "prior_autoregressive",
-                                            "relaxed_wta_steps") \
-                and getattr(cfg, f.name) <= 0:
+        if f.type is int and f.name not in ("seed", "layout_seed", "world_seed") and getattr(cfg, f.name) <= 0:
             parser.error(f"--{f.name.replace('_', '-')} must be positive, got {getattr(cfg, f.name)}")
     checks = [(cfg.d_model % cfg.heads == 0, f"--d-model ({cfg.d_model}) must be divisible by --heads ({cfg.heads})"),
               (cfg.max_tokens >= 3, "--max-tokens must be at least 3 (BOS, one word, EOS)"),
               (0 <= cfg.unimix < 1 and 0 <= cfg.dropout < 1, "--unimix and --dropout must lie in [0, 1)"),
-              (0 <= cfg.relaxed_wta < 1, "--relaxed-wta must lie in [0, 1)"),
-              (cfg.relaxed_wta_steps >= 0, "--relaxed-wta-steps must be 0 or positive"),
-              (cfg.prior_autoregressive == 0 or (cfg.prior_autoregressive > 0 and cfg.prior_components == 1
-                                                 and cfg.stoch > 1),
-               "--prior-autoregressive must be 0 or positive, with --prior-components 1 and --stoch above 1"),
               (cfg.explore_steps >= cfg.seq_len, f"--explore-steps must be at least --seq-len ({cfg.seq_len})"),
               (cfg.env == "babyai" or cfg.goal is None, "--goal is for --env babyai; the others train on their reward"),
               (cfg.env == "babyai" or cfg.seq_len <= cfg.prefill < cfg.env_steps,
@@ -274,6 +241,11 @@ def categorical(probs, generator=None):
     Gumbel-max would need K (imagination draws millions of latent classes per update)."""
     u = torch.rand((*probs.shape[:-1], 1), generator=generator, device=probs.device, dtype=probs.dtype)
     return (probs.cumsum(-1) < u).sum(-1, keepdim=True).clamp(max=probs.shape[-1] - 1)  # (..., 1)
+
+def unimix_log_probs(logits, unimix):
+    """DreamerV3's uniform mix: log((1 - u) softmax(logits) + u / n) over the last axis of n classes, so that no
+    class of a latent or an action ever has probability 0 (a KL to it stays finite, exploration never stops)."""
+    return torch.log((1 - unimix) * logits.softmax(-1) + unimix / logits.shape[-1])  # (..., n)
 
 def lambda_return(reward, cont, value, lam=0.95, gamma=0.997):
     """TD(lambda) returns along an imagined trajectory, bootstrapped with the critic.
@@ -439,26 +411,17 @@ class LayerNormGRU(nn.Module):
 class RSSM(nn.Module):
     """The latent state s_hat = feat = [h, z]: h (.., D) deterministic, z (.., S*K) S one-hot categoricals."""
 
-    def __init__(self, embed, actions, deter=256, stoch=16, classes=16, hidden=256, unimix=0.01, components=1,
-                 autoregressive=0, nonsaturating=False):
+    def __init__(self, embed, actions, deter=256, stoch=16, classes=16, hidden=256, unimix=0.01):
         super().__init__()
-        self.S, self.K, self.D, self.A, self.unimix, self.C = stoch, classes, deter, actions, unimix, components
-        self.nonsaturating = nonsaturating
+        self.S, self.K, self.D, self.A, self.unimix = stoch, classes, deter, actions, unimix
         self.img_in = nn.Sequential(nn.Linear(stoch * classes + actions, hidden, bias=False),
                                     nn.LayerNorm(hidden), nn.SiLU())
         self.gru = LayerNormGRU(hidden, deter)
-        self.prior_net = mlp(deter, hidden, (components if components > 1 else 0) + components * stoch * classes)
+        self.prior_net = mlp(deter, hidden, self.prior_size())
         self.posterior_net = mlp(deter + embed, hidden, stoch * classes)
-        self.ar = autoregressive
-        if autoregressive:  # a masked MLP (MADE, Germain et al. 2015) adds to group s's prior logits what z_<s says
-            self.ar_context = nn.Sequential(nn.Linear(deter, autoregressive), nn.LayerNorm(autoregressive))
-            self.ar_in = nn.Linear(stoch * classes, autoregressive, bias=False)
-            self.ar_out = nn.Linear(autoregressive, stoch * classes, bias=False)
-            nn.init.zeros_(self.ar_out.weight)  # it starts as DreamerV3's independent groups
-            degree = torch.arange(autoregressive) % (stoch - 1)  # hidden unit j reads groups 0..degree[j]
-            group = torch.arange(stoch).repeat_interleave(classes)  # (S*K,) the group of each input and output
-            self.register_buffer("ar_in_mask", (group <= degree[:, None]).float(), persistent=False)  # (H, S*K)
-            self.register_buffer("ar_out_mask", (degree < group[:, None]).float(), persistent=False)  # (S*K, H)
+
+    def prior_size(self):
+        return self.S * self.K  # the prior net's outputs: one logit per class of each group
 
     @staticmethod
     def feat(h, z):
@@ -470,27 +433,15 @@ class RSSM(nn.Module):
     def initial(self, batch, device):
         return torch.zeros(batch, self.D, device=device), torch.zeros(batch, self.S * self.K, device=device)
 
-    def logits(self, raw, nonsaturating=False):
-        """1% uniform mix into the probabilities, before sampling and before the KL (DreamerV3)."""
-        return self.mix_uniform(raw.float().unflatten(-1, (-1, self.K)), nonsaturating)  # (..., S, K) or (..., 1, K)
-
-    def mix_uniform(self, raw, nonsaturating=False):
-        """log((1 - u) softmax(raw) + u / n) over the last axis of n classes. Its gradient on a class is ~ p n / u
-        times the raw log-softmax's where p -> 0: a prior that gives ~0 to the class a posterior chose stops
-        learning there, at 0.99 log(0.99 n / u) = 7.3 nats a group (n = 16), as far as the teleporter's collapsed
-        components sit from the landing they miss (issue 11). ``nonsaturating``: the same value, the raw
-        log-softmax's gradient (straight-through), which never vanishes."""
-        mixed = torch.log((1 - self.unimix) * raw.softmax(-1) + self.unimix / raw.shape[-1])  # (..., n)
-        if not (nonsaturating and torch.is_grad_enabled()):
-            return mixed
-        plain = raw.log_softmax(-1)  # (..., n)
-        return mixed.detach() + plain - plain.detach()
+    def log_probs(self, logits):
+        """A net's flat logits (..., S*K) -> unimixed log-probabilities (..., S, K), for sampling and the KL."""
+        return unimix_log_probs(logits.float().unflatten(-1, (-1, self.K)), self.unimix)  # (..., S, K)
 
     @staticmethod
-    def sample(logits, generator=None):
+    def sample(log_probs, generator=None):
         """Straight-through one-hot sample, flattened: (..., S, K) -> (..., S*K). Without gradients (imagination)
         the straight-through terms are skipped: they add zero."""
-        probs = logits.softmax(-1)  # (..., S, K)
+        probs = log_probs.softmax(-1)  # (..., S, K)
         onehot = torch.zeros_like(probs).scatter_(-1, categorical(probs, generator), 1.0)  # (..., S, K)
         if not torch.is_grad_enabled():
             return onehot.flatten(-2)
@@ -500,82 +451,42 @@ class RSSM(nn.Module):
         """One recurrent step: (B, D), (B, S*K), (B, A) one-hot -> h' (B, D)."""
         return self.gru(self.img_in(torch.cat([z, action], -1)), h)
 
-    def prior(self, h, z=None):
-        """p(z' | h): log-weights (..., C) of its components and each one's group logits (..., C, S, K). With one
-        component (DreamerV3's) the S groups are independent, so an outcome spread over several groups can be
-        sampled mixed with another ("chimeras"); with C > 1 a sample first picks a component, one coherent outcome.
-
-        The autoregressive prior (``autoregressive`` > 0, one component) factorises p(z' | h) group by group,
-        prod_s p(z'_s | h, z'_<s), so any joint outcome can be sampled coherently; its logits are those of each
-        group given the earlier groups of ``z`` (..., S*K), a sample whose probability is being scored (teacher
-        forcing). KL(q || p) for a posterior q of independent groups is then sum_s E_q KL(q_s || p(. | h, z_<s)):
-        with z ~ q, the summed conditional KLs are an unbiased one-sample estimate of the whole KL."""
-        weights, raw = self.components(self.prior_net(h))  # (..., C), (..., C, S*K)
-        if self.ar:
-            if z is None:
-                raise ValueError("the autoregressive prior's logits need the z whose probability they score")
-            raw = raw + self.ar_logits(h, z)[..., None, :]  # (..., 1, S*K)
-        return weights, self.logits(raw, self.nonsaturating)
-
-    def ar_weights(self):
-        return self.ar_in.weight * self.ar_in_mask, self.ar_out.weight * self.ar_out_mask  # (H, S*K), (S*K, H)
-
-    def ar_logits(self, h, z):
-        """The masked MLP's part of every group's prior logits, each from h and the groups before it only:
-        (..., D), (..., S*K) -> (..., S*K)."""
-        w_in, w_out = self.ar_weights()
-        return F.linear(F.silu(self.ar_context(h) + F.linear(z, w_in)), w_out)  # (..., S*K)
-
-    def components(self, raw):
-        """The prior net's output (..., C + C*S*K; C*S*K for one component) -> log-weights (..., C), raw group
-        logits (..., C, S*K)."""
-        if self.C == 1:
-            return torch.zeros(*raw.shape[:-1], 1, device=raw.device), raw[..., None, :]
-        weights = self.mix_uniform(raw[..., :self.C].float(), self.nonsaturating)  # (..., C), mixed as z's
-        return weights, raw[..., self.C:].unflatten(-1, (self.C, self.S * self.K))
+    def prior(self, h):
+        """p(z' | h): log-probabilities (..., S, K) of S independent groups. An outcome spread over several groups
+        can therefore be sampled mixed with another (a "chimera"); section 12 offers a prior that cannot."""
+        return self.log_probs(self.prior_net(h))
 
     def sample_prior(self, h, generator=None):
-        """z' ~ p(z' | h): a component c ~ p(c | h), then its groups: (..., D) -> (..., S*K). Only the drawn
-        component's groups are normalised: imagination, which draws thousands, pays for one, not C."""
-        weights, raw = self.components(self.prior_net(h))  # (..., C), (..., C, S*K)
-        if self.C > 1:
-            c = categorical(weights.exp(), generator)  # (..., 1)
-            raw = raw.gather(-2, c[..., None].expand(*c.shape, raw.shape[-1]))  # (..., 1, S*K)
-        if self.ar:
-            return self.sample_autoregressive(h, raw[..., 0, :], generator)
-        return self.sample(self.logits(raw[..., 0, :]), generator)
+        return self.sample(self.prior(h), generator)  # z' ~ p(z' | h): (..., D) -> (..., S*K)
 
-    def sample_autoregressive(self, h, raw, generator=None):
-        """z'_s ~ p(z'_s | h, z'_<s) for s = 0..S-1 in turn, raw (..., S*K) the prior net's logits: each group's
-        draw is added to the masked MLP's hidden units once, which then give the next group its logits."""
-        w_in, w_out = self.ar_weights()  # (H, S*K), (S*K, H)
-        hidden, groups = self.ar_context(h), []  # (..., H): what z'_<s has added so far
-        for s in range(self.S):
-            cols = slice(s * self.K, (s + 1) * self.K)
-            logits = self.logits(raw[..., cols] + F.linear(F.silu(hidden), w_out[cols]))  # (..., 1, K)
-            groups.append(self.sample(logits, generator))  # (..., K)
-            hidden = hidden + F.linear(groups[-1], w_in[:, cols])  # (..., H)
-        return torch.cat(groups, -1)  # (..., S*K)
+    def kl_losses(self, post, h, free_bits):
+        """DreamerV3's KL balancing: L_dyn trains the prior towards the posterior, L_rep the posterior towards the
+        prior; each is clipped below at ``free_bits`` nats per step, so a KL already that small gives no gradient.
+        post (B, T, S, K) log-probabilities, h (B, T, D) -> two scalars."""
+        prior = self.prior(h)  # (B, T, S, K)
+        dyn = kl_categorical(post.detach(), prior).clamp(min=free_bits)  # (B, T)
+        rep = kl_categorical(post, prior.detach()).clamp(min=free_bits)  # (B, T)
+        return dyn.mean(), rep.mean()
 
     def observe_step(self, h, z, action, embed, is_first, generator=None):
-        """One filtering step: (B, D), (B, S*K), (B, A), (B, E), (B,) -> h_t, z_t, posterior logits.
+        """One filtering step: (B, D), (B, S*K), (B, A), (B, E), (B,) -> h_t, z_t, posterior log-probabilities.
 
         Where is_first, h, z *and the previous action* are reset to zero, so no information leaks across an
         episode start (forgetting the action is a classic port bug)."""
         keep = (1.0 - is_first.float()).unsqueeze(-1)  # (B, 1)
         h = self.step(h * keep, z * keep, action * keep)  # (B, D)
-        post = self.logits(self.posterior_net(torch.cat([h, embed], -1)))  # (B, S, K)
+        post = self.log_probs(self.posterior_net(torch.cat([h, embed], -1)))  # (B, S, K)
         return h, self.sample(post, generator), post
 
     def observe(self, embed, action, is_first, generator=None):
         """Posterior pass over a replayed chunk: embed (B, T, E), action (B, T, A) one-hot of a_{t-1} (the
-        action that led to x_t), is_first (B, T). Returns h (B, T, D), z (B, T, S*K), logits (B, T, S, K)."""
+        action that led to x_t), is_first (B, T). Returns h (B, T, D), z (B, T, S*K), post (B, T, S, K)."""
         h, z = self.initial(embed.shape[0], embed.device)
-        hs, zs, logits = [], [], []
+        hs, zs, posts = [], [], []
         for a, e, first in zip(action.unbind(1), embed.unbind(1), is_first.unbind(1)):  # unbind: one backward, not T
             h, z, post = self.observe_step(h, z, a, e, first, generator)
-            hs.append(h), zs.append(z), logits.append(post)
-        return torch.stack(hs, 1), torch.stack(zs, 1), torch.stack(logits, 1)
+            hs.append(h), zs.append(z), posts.append(post)
+        return torch.stack(hs, 1), torch.stack(zs, 1), torch.stack(posts, 1)
 
     @torch.no_grad()
     def imagine(self, h, z, horizon, policy, generator=None):
@@ -593,49 +504,9 @@ class RSSM(nn.Module):
             feats.append(self.feat(h, z)), actions.append(a)
         return torch.stack(feats, 1), torch.stack(actions, 1)
 
-def kl_categorical(p_logits, q_logits):
-    """KL(p || q) of S independent categoricals, summed over groups: (..., S, K) -> (...)."""
-    return (p_logits.softmax(-1) * (p_logits - q_logits)).sum((-2, -1))
-
-def kl_mixture(post, weights, prior):
-    """KL(q || sum_c w_c p_c), bounded above by -log sum_c w_c exp(-KL(q || p_c)) (the variational bound at its
-    tightest responsibilities); exact for one component. post (..., S, K), weights (..., C), prior (..., C, S, K)."""
-    kl = kl_categorical(post[..., None, :, :], prior)  # (..., C)
-    return -torch.logsumexp(weights - kl, -1)  # (...)
-
-def kl_mixture_parts(post, weights, prior, relax=0.0):
-    """kl_mixture split at its tightest responsibilities r = p(c | z) into the latent groups' part
-    sum_c r_c KL(q || p_c) and the outcome's part KL(r || w); their sum is kl_mixture, value and gradient (r is
-    held fixed: at the optimum its own gradient vanishes). Same shapes as kl_mixture; two (...) tensors.
-
-    ``relax`` > 0 takes r' = (1 - relax) r + relax / C instead, relaxed winner-takes-all (Rupprecht et al., 2017):
-    any r bounds the KL from above, and with the tightest one only the component nearest the posterior learns, so
-    at a 2-way landing one component can win both outcomes and sit between them while the others never move
-    there (the right purple teleporter, issue 11). The relaxed bound pulls every component a little; the weights
-    w learn r' too, so while relaxed none falls below ~relax / C."""
-    kl = kl_categorical(post[..., None, :, :], prior)  # (..., C)
-    r = (weights - kl).softmax(-1).detach() * (1 - relax) + relax / kl.shape[-1]  # (..., C)
-    return (r * kl).sum(-1), (torch.xlogy(r, r) - r * weights).sum(-1)  # (...), (...); xlogy: 0 log 0 = 0
-
-def kl_losses(post, prior, free_bits, free_bits_dyn=None, free_bits_on="mixture", relax=0.0):
-    """DreamerV3's KL balancing: L_dyn trains the prior towards the posterior, L_rep the posterior towards
-    the prior; each is clipped below at its free bits (``free_bits_dyn`` for L_dyn, default ``free_bits``) nats per
-    step, so a KL already that small gives no gradient. post (B, T, S, K), prior = RSSM.prior's (log-weights
-    (B, T, C), logits (B, T, C, S, K)) -> two scalars.
-
-    With a mixture prior the clip on the whole KL leaves the outcome weights slack too: a step whose posterior
-    one component matches costs -log w_c, under 1 nat for any w_c above 1/e, so up to 63% of the weight may sit
-    on components that sample something else. ``free_bits_on="groups"`` clips only the groups' part of L_dyn;
-    KL(r || w) always trains the weights (issue 11). ``relax``: L_dyn by the relaxed bound (``kl_mixture_parts``)."""
-    weights, logits = prior
-    fb_dyn = free_bits if free_bits_dyn is None else free_bits_dyn
-    if free_bits_on == "groups" or relax:
-        groups, outcome = kl_mixture_parts(post.detach(), weights, logits, relax)  # (B, T) each
-        dyn = groups.clamp(min=fb_dyn) + outcome if free_bits_on == "groups" else (groups + outcome).clamp(min=fb_dyn)
-    else:
-        dyn = kl_mixture(post.detach(), weights, logits).clamp(min=fb_dyn)  # (B, T)
-    rep = kl_mixture(post, weights.detach(), logits.detach())
-    return dyn.mean(), rep.clamp(min=free_bits).mean()
+def kl_categorical(p, q):
+    """KL(p || q) of S independent categoricals given as log-probabilities, summed over groups: (..., S, K) -> (...)."""
+    return (p.softmax(-1) * (p - q)).sum((-2, -1))
 
 class TwoHotHead(nn.Module):
     """Reward or critic head: 255-bin two-hot in symlog space, output zero-initialised (predicts 0 at first)."""
@@ -663,8 +534,9 @@ class WorldModel(nn.Module):
         self.cfg, self.actions, self.vocab = cfg, actions, vocab
         self.feat_size = feat = cfg.deter + cfg.stoch * cfg.classes  # F, the size of s_hat = [h, z]
         self.encoder = obs_pair[0](obs_space, cfg.hidden, cfg.hidden, cfg.cnn_depth)
-        self.rssm = RSSM(cfg.hidden, actions, cfg.deter, cfg.stoch, cfg.classes, cfg.hidden, cfg.unimix,
-                         cfg.prior_components, cfg.prior_autoregressive, cfg.nonsaturating_prior)
+        rssm = (functools.partial(MixturePriorRSSM, components=cfg.prior_components)  # section 12, beyond the paper
+                if cfg.prior_components > 1 else RSSM)
+        self.rssm = rssm(cfg.hidden, actions, cfg.deter, cfg.stoch, cfg.classes, cfg.hidden, cfg.unimix)
         self.decoder = obs_pair[1](obs_space, feat, cfg.hidden, cfg.cnn_depth)
         self.reward = TwoHotHead(feat, cfg.hidden)  # trained only where the replay holds rewards
         self.cont = mlp(feat, cfg.hidden, 1, layers=2)  # logit of "not terminal", likewise
@@ -864,8 +736,8 @@ class Translator(nn.Module):
             out[rows, :, n] = tokens
             done = done | (tokens == self.eos)
             if goal is not None and n + 1 >= len(goal):
-                said = (out[rows, :, n + 1 - len(goal):n + 1] == goal).all(-1)  # (r, P) just said the goal
-                done = done | (torch.cummax(said.long(), 1).values > 0)  # ... and every longer prefix
+                just_said = (out[rows, :, n + 1 - len(goal):n + 1] == goal).all(-1)  # (r, P) said the goal now
+                done = done | (torch.cummax(just_said.long(), 1).values > 0)  # ... and every longer prefix
             going = ~done.all(1)  # (r,) rows with a sentence still being written
             if not bool(going.any()):
                 break
@@ -901,6 +773,15 @@ def record_step(ep, obs, action, reward, terminated, info):
                        ("narrator_state", info["narrator_state"]), ("reward", reward), ("is_terminal", terminated)):
         if key in ep:
             ep[key].append(value)
+
+def env_step(env, belief, action, episode=None):
+    """Algorithm 1 lines 4-7: act in the real env, record the transition in ``episode`` (start_episode's lists; not
+    recorded where None), filter the new observation into the posterior ``belief``. -> reward, episode over, info."""
+    obs, reward, terminated, truncated, info = env.step(action)
+    if episode is not None:
+        record_step(episode, obs, action, reward, terminated, info)
+    belief.step(obs, action)
+    return reward, terminated or truncated, info
 
 def finish_episode(ep):
     return {k: np.asarray(v) for k, v in ep.items()}
@@ -1006,28 +887,17 @@ def narrate_windows(narrate, vocab, states, windows, max_tokens):
 
 # ==== 6. The Algorithm 1 update: world model + translator (lines 9-20) =================================
 
-def relaxation(cfg: Config, env_step):
-    """The relaxed winner-takes-all share at ``env_step``: --relaxed-wta, decaying linearly to 0 by
-    --relaxed-wta-steps when that is set. Early, every component learns every outcome, so none is lost; later the
-    tightest bound lets each component sharpen on the outcome it won (issue 11)."""
-    if cfg.relaxed_wta_steps == 0:
-        return cfg.relaxed_wta
-    return cfg.relaxed_wta * max(0.0, 1.0 - env_step / cfg.relaxed_wta_steps)
-
-def world_model_loss(wm: WorldModel, batch, windows, tokens, relax=None):
+def world_model_loss(wm: WorldModel, batch, windows, tokens):
     """L_model = beta_pred L_pred + beta_dyn L_dyn + beta_rep L_rep + beta_trans L_trans (line 20).
 
     batch: a replayed chunk as tensors; windows (W, 3) cut from it; tokens (W, N) the narrations.
     L_pred holds the reward and continue heads when the batch holds rewards; BabyAI's exploration is reward-
     and termination-free (Section 6.1.2), so there they stay untrained.
     Also returns the posterior feats (B, T, F), detached: the actor-critic's start states.
-    ``relax``: the dynamics term's relaxed winner-takes-all share, by default --relaxed-wta (``relaxation``).
     """
     cfg = wm.cfg
     feat, h, post = wm.observe(batch)  # (B, T, F), (B, T, D), (B, T, S, K)        lines 11, 13
-    prior = wm.rssm.prior(h, feat[..., cfg.deter:].detach())  # (B, T, C), (B, T, C, S, K); z: what it scores
-    relax = cfg.relaxed_wta if relax is None else relax
-    dyn, rep = kl_losses(post, prior, cfg.free_bits, cfg.free_bits_dyn, cfg.free_bits_on, relax)  # line 12
+    dyn, rep = wm.rssm.kl_losses(post, h, cfg.free_bits)  # line 12
     pred = wm.decoder.nll(feat, batch["obs"]).mean()
     metrics = {}
     if "reward" in batch:
@@ -1043,10 +913,9 @@ def world_model_loss(wm: WorldModel, batch, windows, tokens, relax=None):
     metrics = {"loss/pred": pred, "loss/dyn": dyn, "loss/rep": rep, "loss/trans": trans, **metrics}
     return loss, metrics, feat.detach()
 
-def train_step(wm, opt, replay, narrate, cfg: Config, rng, relax=None):
+def train_step(wm, opt, replay, narrate, cfg: Config, rng):
     """One world-model + translator update on a replayed batch; returns metrics (the gradient norm included)
-    and the batch's posterior feats (B, T, F) with its is_terminal flags (B, T) (None where reward-free).
-    ``relax`` as in ``world_model_loss``."""
+    and the batch's posterior feats (B, T, F) with its is_terminal flags (B, T) (None where reward-free)."""
     chunk = replay.sample(cfg.batch, cfg.seq_len, rng)  # line 10
     windows = cut_windows(chunk["is_first"], cfg.window, rng)  # line 14
     if len(windows) > cfg.trans_windows:  # a random subset: the translator's cost grows with W
@@ -1054,7 +923,7 @@ def train_step(wm, opt, replay, narrate, cfg: Config, rng, relax=None):
     tokens = torch.as_tensor(narrate_windows(narrate, wm.vocab, chunk["narrator_state"], windows,
                                              cfg.max_tokens), device=cfg.device)  # line 15
     batch = to_torch(chunk, wm.encoder.keys, cfg.device)
-    loss, metrics, feat = world_model_loss(wm, batch, windows, tokens, relax)  # lines 11-19
+    loss, metrics, feat = world_model_loss(wm, batch, windows, tokens)  # lines 11-19
     opt.zero_grad(set_to_none=True)
     loss.backward()
     metrics["grad_norm"] = nn.utils.clip_grad_norm_(wm.parameters(), 1000.0)
@@ -1072,8 +941,7 @@ class Actor(nn.Module):
         self.net, self.actions, self.unimix = mlp(feat, hidden, actions, layers=2), actions, unimix
 
     def log_probs(self, feat):
-        probs = self.net(feat).float().softmax(-1)  # (..., A)
-        return torch.log((1 - self.unimix) * probs + self.unimix / self.actions)  # (..., A)
+        return unimix_log_probs(self.net(feat).float(), self.unimix)  # (..., A)
 
     def sample(self, feat, generator=None):
         return categorical(self.log_probs(feat).exp(), generator).squeeze(-1)  # (...)
@@ -1177,8 +1045,8 @@ def actor_critic_from_replay(wm, ac, feat, is_terminal, horizon):
 
 def start_state(wm, obs, batch):
     """Posterior of the (fixed) start state: h_0 (B, D) and B samples z_0 (B, S*K) (Alg. 2 input s_hat_0)."""
-    f = PosteriorFilter(wm).reset(obs)
-    return f.h.expand(batch, -1), wm.rssm.sample(f.post.expand(batch, -1, -1))
+    belief = PosteriorFilter(wm).reset(obs)
+    return belief.h.expand(batch, -1), wm.rssm.sample(belief.post.expand(batch, -1, -1))
 
 def entails(ids, goal_ids):
     """The paper's entailment: the goal is a substring of the translation (here: of its word ids).
@@ -1214,9 +1082,9 @@ def translation_reward(wm, feats, goal_ids, block=8):
         last = min(first + block - 1, L1)
         lengths = torch.arange(first, last + 1, device=feats.device).expand(len(rows), -1)  # (r, k)
         ids = wm.translator.greedy(feats[rows, :last], lengths, goal=goal_ids)  # (r, k, n)
-        said = entails(ids.flatten(0, 1), goal_ids).view(len(rows), -1)  # (r, k)
-        hit[rows, first - 1:last] = said
-        rows = rows[~said.any(1)]
+        entailed = entails(ids.flatten(0, 1), goal_ids).view(len(rows), -1)  # (r, k)
+        hit[rows, first - 1:last] = entailed
+        rows = rows[~entailed.any(1)]
         if len(rows) == 0:
             break
     return first_hit_reward(hit)
@@ -1291,6 +1159,17 @@ def sentence_bleu4(hypothesis, reference):
     """Sentence BLEU-4 as the paper scores it (sacrebleu), in [0, 1]; under 4 words scores 0."""
     return BLEU4.sentence_score(hypothesis, [reference]).score / 100.0
 
+def translate(wm, feats, lengths, chunk=500):
+    """Greedy translations of windows feats (W, M, F), window w of its first lengths[w] latents, ``chunk`` windows a
+    call (the decoding caches grow with W): W sentences."""
+    return [wm.vocab.decode(ids) for i in range(0, len(feats), chunk)
+            for ids in wm.translator.greedy(feats[i:i + chunk], lengths[i:i + chunk]).cpu()]
+
+def scores(hyps, references):
+    """Sentence BLEU-4 (W,) and exact match (W,) of W translations against their narrations."""
+    return (np.array([sentence_bleu4(hy, re) for hy, re in zip(hyps, references)]),
+            np.array([hy == re for hy, re in zip(hyps, references)]))
+
 def eval_generators(seed, device):
     """A numpy and a torch generator of an evaluation's own, from a seed (an int or a tuple of ints)."""
     rng = np.random.default_rng(seed)
@@ -1309,7 +1188,7 @@ def missed_windows(hyps, references, lengths, at_most=20):
             if hy != re][:at_most]
 
 @torch.no_grad()
-def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
+def evaluate_translation(wm, episodes, narrate, cfg: Config, rng):
     """Translate held-out windows from posterior latents and from prior latents imagined open-loop from the
     window's first posterior state with the window's real actions; compare with the narration.
 
@@ -1329,11 +1208,9 @@ def evaluate_translation(wm, episodes, narrate, cfg: Config, rng, chunk=500):
     references = [narrate(episodes["narrator_state"][e, s:s + n]) for e, s, n in windows]
     report = {"windows": len(windows)}
     for name, feats in (("posterior", post_feats), ("prior", prior_feats)):
-        hyps = [wm.vocab.decode(ids) for i in range(0, len(windows), chunk)
-                for ids in wm.translator.greedy(feats[i:i + chunk], lengths[i:i + chunk]).cpu()]
-        exact = np.array([hy == re for hy, re in zip(hyps, references)])  # (W,)
-        bleu = np.mean([sentence_bleu4(hy, re) for hy, re in zip(hyps, references)])
-        report[name] = {"exact_match": float(exact.mean()), "bleu4": float(bleu),
+        hyps = translate(wm, feats, lengths)
+        bleu, exact = scores(hyps, references)  # (W,), (W,)
+        report[name] = {"exact_match": float(exact.mean()), "bleu4": float(bleu.mean()),
                         "exact_match_by_length": by_window_length(exact, windows[:, 2], cfg.window),
                         "examples": [{"narration": re, "translation": hy}
                                      for hy, re in list(zip(hyps, references))[:5]],
@@ -1346,16 +1223,14 @@ def evaluate_policy(env, wm, actor, goal_obj, horizon, episodes, seed):
     """Real-environment success (Section 6.1.2): episodes of at most ``horizon`` steps with the policy's
     sampled actions; success = facing the goal object at some step."""
     _, gen = eval_generators(seed, next(wm.parameters()).device)
-    successes, f = 0, PosteriorFilter(wm, gen)
+    successes, belief = 0, PosteriorFilter(wm, gen)
     for _ in range(episodes):
         obs, info = env.reset()
-        f.reset(obs)
+        belief.reset(obs)
         for _ in range(horizon):
             if envs.babyai_goal_reached(info["narrator_state"], *goal_obj):
                 break
-            action = int(actor.sample(f.feat, gen))
-            obs, _, _, _, info = env.step(action)
-            f.step(obs, action)
+            _, _, info = env_step(env, belief, int(actor.sample(belief.feat, gen)))
         successes += bool(envs.babyai_goal_reached(info["narrator_state"], *goal_obj))
     return successes
 
@@ -1376,29 +1251,27 @@ def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_en
     with the pictures of their execution, ``env.frame()``) and the episodes as records (start_episode's keys).
     """
     rng, gen = eval_generators(seed, next(wm.parameters()).device)
-    plans, records, f = [], [], PosteriorFilter(wm, gen)
+    plans, records, belief = [], [], PosteriorFilter(wm, gen)
     for episode in range(episodes):
         obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)  # stochastic envs draw from it
-        f.reset(obs)
+        belief.reset(obs)
         ep, done = start_episode(obs, info, rewarded=True), False
         while not done:
-            feats, actions = wm.rssm.imagine(f.h, f.z, horizon, actor.greedy, gen)  # (1, L+1, F), (1, L)
+            feats, actions = wm.rssm.imagine(belief.h, belief.z, horizon, actor.greedy, gen)  # (1, L+1, F), (1, L)
             n = int(plan_lengths(wm, feats)[0])  # latent states of the plan, up to its predicted end
-            said = wm.vocab.decode(wm.translator.greedy(feats[:, :n], torch.tensor([n], device=feats.device))[0])
+            sentence = translate(wm, feats[:, :n], torch.tensor([n], device=feats.device))[0]
             start, shown = len(ep["is_first"]) - 1, [env.frame()] if len(plans) < frames else None
             for action in actions[0, :n - 1].tolist():
-                obs, reward, terminated, truncated, info = env.step(action)
-                record_step(ep, obs, action, reward, terminated, info)
-                f.step(obs, action)
+                _, done, info = env_step(env, belief, action, ep)
                 if shown is not None:
                     shown.append(env.frame())
-                done = terminated or truncated or bool(real_end and real_end(info))
+                done = done or bool(real_end and real_end(info))
                 if done:
                     break
             done = done or n - 1 < horizon
             narration = narrate(np.array(ep["narrator_state"][start:]))
-            plans.append({"episode": episode, "start": start, "steps": len(ep["is_first"]) - 1 - start, "plan": said,
-                          "narration": narration, "bleu4": sentence_bleu4(said, narration),
+            plans.append({"episode": episode, "start": start, "steps": len(ep["is_first"]) - 1 - start,
+                          "plan": sentence, "narration": narration, "bleu4": sentence_bleu4(sentence, narration),
                           **({"frames": shown} if shown is not None else {})})
         records.append(finish_episode(ep))
     return plans, records
@@ -1428,10 +1301,10 @@ def posterior_window_scores(wm, records, narrate, length, generator):
         T = feat.shape[1]  # (1, T, F)
         windows = np.array([(0, s, min(length, T - s)) for s in range(0, T, length)])  # (W, 3)
         window_feats, lengths = gather_windows(feat, windows, length)  # (W, M, F), (W,)
-        hyps += [wm.vocab.decode(ids) for ids in wm.translator.greedy(window_feats, lengths).cpu()]
+        hyps += translate(wm, window_feats, lengths)
         refs += [narrate(ep["narrator_state"][s:s + n]) for _, s, n in windows]
-    return (float(np.mean([sentence_bleu4(h, r) for h, r in zip(hyps, refs)])),
-            float(np.mean([h == r for h, r in zip(hyps, refs)])))
+    bleu, exact = scores(hyps, refs)
+    return float(bleu.mean()), float(exact.mean())
 
 def achievements_unlocked(record):
     """Names of the Crafter achievements an episode record unlocked."""
@@ -1515,31 +1388,27 @@ def landing_frequencies(readings):
 def tvd_of_frequencies(frequencies):
     """Per teleporter, the total variation distance between landing frequencies and its true probabilities."""
     tvd = {}
-    for name, said in frequencies.items():
+    for name, told in frequencies.items():
         true = {narrators.REGION_OF[cell]: p for cell, p in envs.TELEPORTERS[name][2]}
-        tvd[name] = 0.5 * sum(abs(said.get(o, 0.0) - true.get(o, 0.0)) for o in set(said) | set(true))
+        tvd[name] = 0.5 * sum(abs(told.get(o, 0.0) - true.get(o, 0.0)) for o in set(told) | set(true))
     return tvd
-
-def tvd_of_readings(readings):
-    """Per-teleporter TVD of one batch of plan translations (the teleporters they use)."""
-    return tvd_of_frequencies(landing_frequencies(readings))
-
-def episode_averaged_tvd(episodes):
-    """The paper authors' aggregation: the readings of all plans of each episode pooled into landing frequencies,
-    those averaged over the episodes that used the teleporter, one TVD per teleporter. episodes: [readings].
-    One difference: here a sentence that cannot be read is an outcome of probability 0 for every teleporter used
-    (``landing_frequencies``); the authors' parser counts only a wrong continuation after a recognised use."""
-    return tvd_of_frequencies(mean_landing_frequencies([landing_frequencies(readings) for readings in episodes]))
 
 def mean_landing_frequencies(frequencies):
     """[{teleporter: {outcome: frequency}}] -> per teleporter, each outcome's frequency averaged over the entries
     that used the teleporter (0 where one of them never said that outcome)."""
     mean = {}
     for name in envs.TELEPORTERS:
-        used = [f[name] for f in frequencies if name in f]
+        used = [entry[name] for entry in frequencies if name in entry]
         if used:
-            mean[name] = {o: float(np.mean([f.get(o, 0.0) for f in used])) for o in set().union(*used)}
+            mean[name] = {o: float(np.mean([u.get(o, 0.0) for u in used])) for o in set().union(*used)}
     return mean
+
+def episode_averaged_tvd(episodes):
+    """The paper authors' aggregation: the readings of all plans of each episode pooled into landing frequencies,
+    those averaged over the episodes that used the teleporter, one TVD per teleporter. episodes: [readings].
+    One difference: here a sentence that cannot be read is an outcome of probability 0 for every teleporter
+    (``landing_frequencies``); the authors' parser counts only a wrong continuation after a recognised use."""
+    return tvd_of_frequencies(mean_landing_frequencies([landing_frequencies(readings) for readings in episodes]))
 
 def perfect_readings(readings, rng):
     """The same teleporter uses with every landing drawn from the true probabilities: what a perfect world
@@ -1553,93 +1422,60 @@ def mean_tvd(tvd):
     return float(np.mean(list(tvd.values()))) if tvd else None  # None: no teleporter used
 
 @torch.no_grad()
-def sampled_plan_readings(wm, actor, f, n, horizon, gen):
-    """``n`` plans from the filter's state, each from its own posterior sample z_0, with sampled latents and
+def sampled_plan_readings(wm, actor, belief, n, horizon, gen):
+    """``n`` plans from the belief's state, each from its own posterior sample z_0, with sampled latents and
     the policy's sampled actions, cut where the model predicts their episode ends (what an imagined rollout
     holds after a terminal state was never trained on: the replay starts a new episode there), translated.
     Returns the sentences and where each says the teleporters led."""
-    h, z = f.h.expand(n, -1), wm.rssm.sample(f.post.expand(n, -1, -1), gen)  # (n, D), (n, S*K)
+    h, z = belief.h.expand(n, -1), wm.rssm.sample(belief.post.expand(n, -1, -1), gen)  # (n, D), (n, S*K)
     feats, _ = wm.rssm.imagine(h, z, horizon, functools.partial(actor.sample, generator=gen), gen)  # (n, L+1, F)
-    sentences = [wm.vocab.decode(row) for row in wm.translator.greedy(feats, plan_lengths_from_continue(wm, feats))]
+    sentences = translate(wm, feats, plan_lengths_from_continue(wm, feats))
     return sentences, [narrators.read_teleports(s) for s in sentences]
 
 @torch.no_grad()
 def evaluate_tvd(env, wm, actor, cfg: Config, seed):
     """The stochastic evaluation and the evaluation return, on the same ``eval_episodes`` episodes.
 
-    From each start state, ``tvd_plans`` sampled plans of ``horizon`` steps are read back; then the agent moves on by
-    executing its policy for ``horizon`` steps. The headline ``tvd`` aggregates as the paper's authors do
-    (``episode_averaged_tvd``), averaged over the teleporters used. Beside it, each with the floor a perfect model
-    leaves with as many plans: the TVD per start state averaged over start states, and the TVD of the counts pooled
-    over all plans; and ``landings``, the pooled frequencies themselves (which region each teleporter was said to
-    lead to; "None": unreadable), to see where a teleporter's TVD comes from. ``authors_reading``: the headline with
-    the sentences read as the paper's authors read them (``narrators.read_teleports_as_the_authors``), where a
-    sentence that cannot be read counts only against the teleporters it names.
+    From each start state, ``tvd_plans`` sampled plans of ``horizon`` steps are read back; then the agent moves on
+    by executing its policy for ``horizon`` steps. ``tvd`` aggregates as the paper's authors do
+    (``episode_averaged_tvd``), averaged over the teleporters used; ``floor`` is the same for a perfect model with
+    the same teleporter uses (``perfect_readings``), the TVD that a finite number of plans leaves.
     """
     rng, gen = eval_generators(seed, cfg.device)
-    f = PosteriorFilter(wm, gen)
-    per_start, floor, episodes, authors, returns, examples = [], [], [], [], [], []
+    belief, episodes, returns = PosteriorFilter(wm, gen), [], []
     for episode in range(cfg.eval_episodes):
         obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)
-        f.reset(obs)
-        done, ret = False, 0.0
-        episodes.append([])
-        authors.append([])
+        belief.reset(obs)
+        done, ret, readings = False, 0.0, []
         while not done:
-            sentences, readings = sampled_plan_readings(wm, actor, f, cfg.tvd_plans, cfg.horizon, gen)
-            tvd = tvd_of_readings(readings)
-            if tvd:
-                per_start.append(mean_tvd(tvd))
-                floor.append(mean_tvd(tvd_of_readings(perfect_readings(readings, rng))))
-                if len(examples) < 3:
-                    examples.append({"tvd": tvd, "plans": sentences[:5]})
-            episodes[-1] += readings
-            authors[-1] += [narrators.read_teleports_as_the_authors(s) for s in sentences]
+            sentences, plan_readings = sampled_plan_readings(wm, actor, belief, cfg.tvd_plans, cfg.horizon, gen)
+            readings += plan_readings
             for _ in range(cfg.horizon):
-                action = int(actor.sample(f.feat, gen))
-                obs, reward, terminated, truncated, info = env.step(action)
-                f.step(obs, action)
-                ret, done = ret + reward, terminated or truncated
+                reward, done, info = env_step(env, belief, int(actor.sample(belief.feat, gen)))
+                ret += reward
                 if done:
                     break
+        episodes.append(readings)
         returns.append(ret)
-    readings_all = sum(episodes, [])
-    landings = landing_frequencies(readings_all)
-    pooled = tvd_of_frequencies(landings)
-    averaged = episode_averaged_tvd(episodes)
-    result = {"tvd": mean_tvd(averaged), "per_teleporter": averaged,
-              "floor": mean_tvd(episode_averaged_tvd([perfect_readings(r, rng) for r in episodes])),
-              "mean_tvd": float(np.mean(per_start)) if per_start else None,
-              "floor_tvd": float(np.mean(floor)) if floor else None, "pooled_tvd": mean_tvd(pooled),
-              "pooled_floor_tvd": mean_tvd(tvd_of_readings(perfect_readings(readings_all, rng))),
-              "pooled_per_teleporter": pooled, "start_states": len(per_start),
-              "landings": {t: {str(o): p for o, p in said.items()} for t, said in landings.items()},
-              "unreadable": sum(r is None for r in readings_all) / max(1, len(readings_all)),
-              "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
-              "examples": examples}
-    # the same aggregation of the authors' reading, drawn last so that the figures above stay as they were
-    by_authors = episode_averaged_tvd(authors)
-    result["authors_reading"] = {"tvd": mean_tvd(by_authors), "per_teleporter": by_authors,
-                                 "floor": mean_tvd(episode_averaged_tvd([perfect_readings(r, rng) for r in authors]))}
-    return result
+    per_teleporter = episode_averaged_tvd(episodes)
+    every = sum(episodes, [])
+    return {"tvd": mean_tvd(per_teleporter), "per_teleporter": per_teleporter,
+            "floor": mean_tvd(episode_averaged_tvd([perfect_readings(r, rng) for r in episodes])),
+            "unreadable": sum(r is None for r in every) / max(1, len(every)),
+            "return": float(np.mean(returns)), "success": float(np.mean([r > 0 for r in returns])),
+            "examples": sentences[:5]}
 
 def plot_tvd(evals, path, title):
     """The paper's Figure 3, for one run."""
     plot_curves(evals, "env_steps", [("TVD", [("tvd", "o-", "TVD (episodes averaged, the authors')"),
-                                              ("floor", "k--", "perfect model, same plans"),
-                                              ("mean_tvd", "s-", "per start state"),
-                                              ("pooled_tvd", "^-", "pooled over all plans")], (0, 1)),
+                                              ("floor", "k--", "perfect model, same plans")], (0, 1)),
                                      ("evaluation return", [("return", "o-", None)], (-0.05, 1.05))], path, title)
 
 def tvd_summary(final):
     if final["tvd"] is None:
         return f"final TVD: none (no plan used a teleporter), evaluation return {final['return']:.2f}"
     return (f"final TVD {final['tvd']:.3f} (episodes averaged, as the paper's authors; a perfect model with as many "
-            f"plans: {final['floor']:.3f}), per start state {final['mean_tvd']:.3f} (perfect: "
-            f"{final['floor_tvd']:.3f}), pooled over all plans {final['pooled_tvd']:.3f} (perfect: "
-            f"{final['pooled_floor_tvd']:.3f}), evaluation return {final['return']:.2f}"
-            + (f"; {final['authors_reading']['tvd']:.3f} with the sentences read as the paper's authors read them"
-               if final.get("authors_reading", {}).get("tvd") is not None else ""))
+            f"plans: {final['floor']:.3f}), evaluation return {final['return']:.2f}")
 
 # ==== 10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main() ====
 
@@ -1699,8 +1535,9 @@ def make_world_model(spec: EnvSpec, env, cfg: Config):
 
 
 class Run:
-    """Everything Algorithm 1 trains and keeps: world model + translator, optimiser, actor-critic (online),
-    replay, counters, generators; fresh, or restored from the checkpoint of an interrupted run."""
+    """What Algorithm 1 trains and keeps: world model + translator, its optimiser, the actor-critic (online), the
+    replay, the counters and the generators; fresh, with line 3's random data, or restored from the resume state
+    of an interrupted run."""
 
     def __init__(self, cfg: Config, spec: EnvSpec, run_dir, state=None):
         self.cfg, self.spec, self.run_dir, self.keys = cfg, spec, run_dir, run_files(spec)["keys"]
@@ -1719,51 +1556,37 @@ class Run:
                 self.replay.add_episode(ep)
             self.step, self.updates, self.returns, self.explore_s, self.train_s = steps, 0, [], time.time() - t0, 0.0
             if not spec.online:
-                save_npz_atomic(self.replay.flat, os.path.join(run_dir, "replay.npz"))  # extrinsic baseline
+                save_atomic(self.replay.flat, os.path.join(run_dir, "replay.npz"))  # for the extrinsic baseline
         else:
-            self.wm.load_state_dict(state["wm"]), self.opt.load_state_dict(state["opt"])
-            self.log.restore(state["rows"])
-            self.rng.bit_generator.state = state["numpy_rng"]
-            torch.set_rng_state(state["torch_rng"].cpu())
-            if state["cuda_rng"]:
-                torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda_rng"]])
-            for ep in (state["replay"], state["episode"]):  # the episode in progress was cut where it stopped
-                if ep is not None:
-                    self.replay.add_episode({k: v.cpu().numpy() if torch.is_tensor(v) else v for k, v in ep.items()})
-            for key in ("step", "updates", "returns", "explore_s", "train_s"):
-                setattr(self, key, state[key])
-            if spec.online:
-                self.ac.load_training_state(state["ac"])
-                self.env.reset(seed=cfg.seed + 1_000_003 * self.step)  # a new episode, outcomes seeded from here
-        self.filter, self.episode = PosteriorFilter(self.wm), None
+            self.restore(state)
+        self.belief, self.episode = PosteriorFilter(self.wm), None
         if spec.online:
             self.new_episode(*self.env.reset())
 
+    def restore(self, state):
+        self.wm.load_state_dict(state["state_dict"]), self.opt.load_state_dict(state["opt"])
+        self.log.restore(state["rows"])
+        self.rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"].cpu())
+        if state["cuda_rng"]:
+            torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda_rng"]])
+        for ep in (state["replay"], state["episode"]):  # the episode in progress was cut where it stopped
+            if ep is not None:
+                self.replay.add_episode({k: v.cpu().numpy() if torch.is_tensor(v) else v for k, v in ep.items()})
+        for key in ("step", "updates", "returns", "explore_s", "train_s"):
+            setattr(self, key, state[key])
+        if self.ac is not None:
+            self.ac.load_training_state(state["ac"])
+            self.env.reset(seed=self.cfg.seed + 1_000_003 * self.step)  # a new episode, outcomes seeded from here
+
     def new_episode(self, obs, info):
-        self.filter.reset(obs)
+        self.belief.reset(obs)
         self.episode, self.episode_return = start_episode(obs, info, rewarded=self.spec.online), 0.0
 
-    @torch.no_grad()
-    def act(self):
-        """Lines 3-7: act from the posterior of the real state, step the env, store the transition."""
-        action = int(self.ac.actor.sample(self.filter.feat))
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        record_step(self.episode, obs, action, reward, terminated, info)
-        self.filter.step(obs, action)
-        self.step, self.episode_return = self.step + 1, self.episode_return + reward
-        if terminated or truncated:
-            self.replay.add_episode(finish_episode(self.episode))
-            self.returns.append(self.episode_return)
-            self.new_episode(*self.env.reset())
-
-    def update(self):
-        """Lines 9-20; online, then the actor-critic in imagination from the batch's posterior states."""
-        metrics, feat, is_terminal = train_step(self.wm, self.opt, self.replay, self.spec.narrate, self.cfg, self.rng,
-                                                relaxation(self.cfg, self.step))
-        if self.ac is not None:
-            metrics.update(actor_critic_from_replay(self.wm, self.ac, feat, is_terminal, self.cfg.horizon))
-            metrics["train_return"] = float(np.mean(self.returns[-20:])) if self.returns else None
-        return metrics
+    def end_episode(self):
+        self.replay.add_episode(finish_episode(self.episode))  # line 7: whole episodes enter the replay
+        self.returns.append(self.episode_return)
+        self.new_episode(*self.env.reset())
 
     def evaluate(self):
         self.wm.eval()  # no translator dropout while evaluating
@@ -1772,13 +1595,13 @@ class Run:
         return row
 
     def checkpoint(self):
-        save_atomic({"settings": {k: getattr(self.cfg, k) for k in self.keys}, "wm": self.wm.state_dict(),
-                     "opt": self.opt.state_dict(), "numpy_rng": self.rng.bit_generator.state, "rows": self.log.rows,
-                     "torch_rng": torch.get_rng_state(), "replay": as_tensors(self.replay.flat),
-                     "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-                     "episode": self.episode and finish_episode(self.episode), "step": self.step,
-                     "updates": self.updates, "returns": self.returns, "explore_s": self.explore_s,
-                     "train_s": self.train_s, **({"ac": self.ac.training_state()} if self.ac else {})},
+        ac = {"ac": self.ac.training_state()} if self.ac else {}
+        save_atomic(saved_model(self.cfg, self.keys, self.wm, opt=self.opt.state_dict(), rows=self.log.rows,
+                                numpy_rng=self.rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+                                cuda_rng=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+                                replay=as_tensors(self.replay.flat), episode=self.episode and finish_episode(
+                                    self.episode), step=self.step, updates=self.updates, returns=self.returns,
+                                explore_s=self.explore_s, train_s=self.train_s, **ac),
                     os.path.join(self.run_dir, RESUME))
 
 
@@ -1793,12 +1616,20 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
     bar = tqdm(total=run.total, initial=run.updates, desc="online" if spec.online else "world model", unit="upd",
                dynamic_ncols=True)
     while run.updates < run.total:
-        if spec.online:
-            run.act()
+        if spec.online:  # lines 3-7: act from the posterior of the real state, store the transition
+            with torch.no_grad():
+                action = int(run.ac.actor.sample(run.belief.feat))
+            reward, done, _ = env_step(run.env, run.belief, action, run.episode)
+            run.step, run.episode_return = run.step + 1, run.episode_return + reward
+            if done:
+                run.end_episode()
         due = not spec.online or run.step % cfg.train_every == 0
-        if due:
+        if due:  # lines 9-20; online, then the actor-critic in imagination from the batch's posterior states
             run.updates += 1
-            metrics = run.update()
+            metrics, feat, is_terminal = train_step(run.wm, run.opt, run.replay, spec.narrate, cfg, run.rng)
+            if spec.online:
+                metrics.update(actor_critic_from_replay(run.wm, run.ac, feat, is_terminal, cfg.horizon))
+                metrics["train_return"] = float(np.mean(run.returns[-20:])) if run.returns else None
             bar.update(1)
             if run.updates % cfg.log_every == 0 or run.updates == run.total:
                 row = run.log.write({"env_steps": run.step, "updates": run.updates, **metrics,
@@ -1812,26 +1643,27 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
             run.train_s = time.time() - start
             run.checkpoint()
     bar.close()
-    files = run_files(spec)
-    final, plot_name, keys = files["checkpoint"], files["figure"], files["keys"]
+    return finish_training(run, start)
+
+
+def finish_training(run: Run, start):
+    """The run's figure, then its final checkpoint (the resume state has served): the model, checkpoint, path."""
+    cfg, spec, files = run.cfg, run.spec, run_files(run.spec)
     evals = [r for r in run.log.rows if "return" in r]
     if spec.online:
-        spec.plot(evals, os.path.join(run_dir, plot_name),
+        spec.plot(evals, os.path.join(run.run_dir, files["figure"]),
                   f"translation gradients {'detached' if cfg.detach_translator else 'on'}")
     else:
         losses = [(k, [(k, "-", None)], None) for k in run.log.rows[0] if k.startswith("loss/")]
-        plot_curves(run.log.rows, "updates", losses, os.path.join(run_dir, plot_name))
+        plot_curves(run.log.rows, "updates", losses, os.path.join(run.run_dir, files["figure"]))
     train_s = time.time() - start
-    ckpt = {"settings": {k: getattr(cfg, k) for k in keys}, "state_dict": run.wm.state_dict(),
-            "vocab": run.wm.vocab.words,
-            "history": evals, "timing": {"explore_s": round(run.explore_s, 1), "train_s": round(train_s, 1),
-                                         "updates_per_s": round(run.total / train_s, 2)},
-            **({"actor": run.ac.actor.state_dict(), "critic": run.ac.critic.state_dict()} if run.ac else {})}
-    if spec.online and cfg.keep_replay:  # the episode in progress is left out, as a resumed run cuts it
-        save_npz_atomic(run.replay.flat, os.path.join(run_dir, "replay.npz"))
-    save_final(ckpt, os.path.join(run_dir, final))  # before any report, which a rerun redoes
-    print(f"saved {os.path.join(run_dir, final)}; random data {run.explore_s:.0f} s, training {train_s:.0f} s")
-    return run.wm, ckpt, os.path.join(run_dir, final)
+    ckpt = saved_model(cfg, files["keys"], run.wm, run.ac, history=evals,
+                       timing={"explore_s": round(run.explore_s, 1), "train_s": round(train_s, 1),
+                               "updates_per_s": round(run.total / train_s, 2)})
+    path = os.path.join(run.run_dir, files["checkpoint"])
+    save_final(ckpt, path)  # before any report, which a rerun redoes
+    print(f"saved {path}; random data {run.explore_s:.0f} s, training {train_s:.0f} s")
+    return run.wm, ckpt, path
 
 
 def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
@@ -1844,8 +1676,8 @@ def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
         heldout = {k: np.stack([ep[k] for ep in episodes]) for k in episodes[0]}  # (B, T, ...)
         ckpt["report"] = {**evaluate_translation(wm, heldout, spec.narrate, cfg, heldout_rng), **ckpt["timing"]}
         save_atomic(ckpt, path)
-        with open(os.path.join(os.path.dirname(path), "wm_report.json"), "w") as f:
-            json.dump(ckpt["report"], f, indent=2)
+        with open(os.path.join(os.path.dirname(path), "wm_report.json"), "w") as file:
+            json.dump(ckpt["report"], file, indent=2)
     report = ckpt["report"]
     kinds = (("posterior", "posterior latents"), ("prior", "imagined latents (open loop)"))
     for name, _ in kinds:
@@ -1908,10 +1740,9 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
                                                  if r.get("real_success") == cfg.eval_episodes), None),
               "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plan_texts(plans),
               "policy_s": round(time.time() - start, 1)}
-    save_atomic({"settings": dataclasses.asdict(cfg), "actor": ac.actor.state_dict(), "critic": ac.critic.state_dict()},
-                os.path.join(out_dir, "policy.pt"))
-    with open(os.path.join(out_dir, "report.json"), "w") as f:
-        json.dump(report, f, indent=2)
+    save_atomic(saved_model(cfg, [f.name for f in dataclasses.fields(Config)], ac=ac), os.path.join(out_dir, "policy.pt"))
+    with open(os.path.join(out_dir, "report.json"), "w") as file:
+        json.dump(report, file, indent=2)
     print_plans(plans)
     print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f}; policy, metrics and success.png in {out_dir}")
     print(f"real success {real}/{cfg.eval_episodes}")
@@ -1932,8 +1763,8 @@ def online_report(cfg: Config, spec: EnvSpec, wm, ckpt, path, trained):
     plot_plans(plans, os.path.join(run_dir, "plans.png"), "what the agent said before acting, and what then happened")
     scored = "plan_bleu4" in final  # deterministic: the evaluation scored its plans; stochastic: only informative
     report = {"plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), **final, "example_plans": plan_texts(plans)}
-    with open(os.path.join(run_dir, "report.json"), "w") as f:
-        json.dump(report, f, indent=2)
+    with open(os.path.join(run_dir, "report.json"), "w") as file:
+        json.dump(report, file, indent=2)
     print_plans(plans[:4], "" if scored else "(stochastic: they may differ)")
     if not scored:
         print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (informative: outcomes are random)")
@@ -2011,23 +1842,32 @@ class MetricLog:
         row = {k: round(float(v.detach() if torch.is_tensor(v) else v), 5) if isinstance(v, (float, torch.Tensor))
                else v for k, v in row.items()}
         self.rows.append(row)
-        with open(self.path, "a") as f:
-            f.write(json.dumps(row) + "\n")
+        with open(self.path, "a") as file:
+            file.write(json.dumps(row) + "\n")
         return row
 
     def restore(self, rows):
         """The rows of a checkpoint: later ones, written after it, are dropped."""
         self.rows = list(rows)
-        with open(self.path, "w") as f:
-            f.writelines(json.dumps(r) + "\n" for r in self.rows)
+        with open(self.path, "w") as file:
+            file.writelines(json.dumps(r) + "\n" for r in self.rows)
+
+def pyplot():
+    import matplotlib  # imported when a figure is drawn: a run that draws none starts faster
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+    return plt
+
+def save_figure(fig, path, title, dpi):
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
 
 def plot_curves(rows, x, panels, path, title="", scale=None):
     """One figure, a panel per (y label, [(metric, line style, legend label), ...], y limits or None), each
     metric against ``x`` over the rows that hold it; ``scale`` divides a metric (counts -> rates)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.2), squeeze=False)
+    fig, axes = pyplot().subplots(1, len(panels), figsize=(4.5 * len(panels), 3.2), squeeze=False)
     for ax, (label, lines, ylim) in zip(axes[0], panels):
         for key, style, legend in lines:
             divide = (scale or {}).get(key, 1)
@@ -2039,53 +1879,44 @@ def plot_curves(rows, x, panels, path, title="", scale=None):
             ax.set_ylim(*ylim)
         if any(legend for _, _, legend in lines):
             ax.legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, title, dpi=100)
 
 def plot_plans(plans, path, title, rows=4):
     """What the agent says before it acts: for the first plans that hold pictures, the frames of the plan's
     execution in a row, the translation of the plan above them and the narration of the execution below."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     shown = [p for p in plans if "frames" in p][:rows]
     if not shown:
         return
-    fig, axes = plt.subplots(len(shown), 1, figsize=(16, 2.2 * len(shown)), squeeze=False)
+    fig, axes = pyplot().subplots(len(shown), 1, figsize=(16, 2.2 * len(shown)), squeeze=False)
     for ax, p in zip(axes[:, 0], shown):
         ax.imshow(np.concatenate(p["frames"], 1))  # (H, n*W, 3): s_0 .. s_n side by side
         ax.set_xticks([]), ax.set_yticks([])
         ax.set_title(textwrap.shorten(f"said: {p['plan']}", 190), fontsize=9, loc="left")
         ax.set_xlabel(textwrap.shorten(f"happened: {p['narration']}   (BLEU-4 {p['bleu4']:.2f})", 190), fontsize=9,
                       loc="left")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path, title, dpi=80)
 
 class CheckpointMismatch(Exception):
     pass
 
 def save_atomic(obj, path):
-    """A checkpoint is written whole or not at all: a run killed while saving keeps the previous one."""
+    """A checkpoint (or, for a .npz path, a dict of arrays, compressed) is written whole or not at all: a run killed
+    while saving keeps the previous one."""
     try:
-        torch.save(obj, path + ".tmp")
+        with open(path + ".tmp", "wb") as file:  # numpy adds no .npz to an open file's name
+            np.savez_compressed(file, **obj) if path.endswith(".npz") else torch.save(obj, file)
         os.replace(path + ".tmp", path)
     finally:
         if os.path.exists(path + ".tmp"):
             os.remove(path + ".tmp")
 
-def save_npz_atomic(arrays, path):
-    """Arrays (a replay) saved compressed, whole or not at all, as save_atomic."""
-    tmp = path[:-len(".npz")] + ".tmp.npz"  # numpy would add .npz to a name without it
-    try:
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+def saved_model(cfg: Config, keys, wm=None, ac=None, **extra):
+    """The one format of what a run saves: the settings it must match (``keys``), the weights of the world model
+    and translator and of the actor-critic where given, and anything else the run keeps (``extra``). A world model,
+    an online run and a policy are saved so; the resume state of an interrupted run adds its training state."""
+    return {"settings": {k: getattr(cfg, k) for k in keys},
+            **({"state_dict": wm.state_dict(), "vocab": wm.vocab.words} if wm is not None else {}),
+            **({"actor": ac.actor.state_dict(), "critic": ac.critic.state_dict()} if ac is not None else {}), **extra}
 
 def as_tensors(arrays):
     """numpy arrays as tensors sharing their memory: torch.save writes a tensor's bytes straight into the file, while a
@@ -2153,6 +1984,57 @@ def find_run(cfg: Config, run_dir, final_name, keys):
         os.remove(resume)  # --retrain gives up the interrupted run
     final = os.path.join(run_dir, final_name)
     return ("finished", final) if os.path.exists(final) and not cfg.retrain else ("fresh", None)
+
+
+# ==== 12. Beyond the paper: a mixture prior for coherent stochastic outcomes ===============================
+# DreamerV3's prior draws its S latent groups independently given h. Where the next state is random and an outcome
+# is spread over several groups (a teleporter that lands in one of three rooms), an independent draw mixes groups of
+# different outcomes: a "chimera", a state that is no landing at all, which the translator then has to read. On the
+# stochastic teleporter, one imagined step in front of a teleporter, 0.2% of the factorised prior's samples were
+# typical of a true landing, against 88% for a mixture of 4 components (benchmark/results/README.md). The mixture
+# draws an outcome component c ~ p(c | h) first, then the S groups given h and c, so every sample is one coherent
+# outcome. ``--prior-components C`` (C > 1) selects it; nothing else in the file changes.
+
+class MixturePriorRSSM(RSSM):
+    """RSSM with the prior p(z' | h) = sum_c p(c | h) prod_s p_c(z'_s | h): C weights and C sets of group logits."""
+
+    def __init__(self, *args, components=4, **kwargs):
+        self.C = components  # read by prior_size() while RSSM.__init__ builds the prior net
+        super().__init__(*args, **kwargs)
+
+    def prior_size(self):
+        return self.C + self.C * self.S * self.K  # log-weights of the C components, then each one's group logits
+
+    def log_weights(self, out):
+        return unimix_log_probs(out[..., :self.C].float(), self.unimix)  # (..., C): mixed as a latent group is
+
+    def prior(self, h):
+        """Log-weights (..., C) of the components and each one's log-probabilities (..., C, S, K)."""
+        out = self.prior_net(h)  # (..., C + C*S*K)
+        return self.log_weights(out), self.log_probs(out[..., self.C:]).unflatten(-2, (self.C, self.S))  # (..., C, S, K)
+
+    def sample_prior(self, h, generator=None):
+        """A component c ~ p(c | h), then its groups; only the drawn component is normalised, so imagination, which
+        draws thousands of states, pays for one softmax, not C."""
+        out = self.prior_net(h)  # (..., C + C*S*K)
+        c = categorical(self.log_weights(out).exp(), generator)  # (..., 1)
+        logits = out[..., self.C:].unflatten(-1, (self.C, -1))  # (..., C, S*K)
+        chosen = logits.gather(-2, c[..., None].expand(*c.shape, logits.shape[-1]))[..., 0, :]  # (..., S*K)
+        return self.sample(self.log_probs(chosen), generator)
+
+    @staticmethod
+    def kl(post, log_weights, prior):
+        """KL(q || sum_c w_c p_c) <= -log sum_c w_c exp(-KL(q || p_c)), the variational bound at its tightest
+        responsibilities (exact for one component): post (..., S, K), log_weights (..., C), prior (..., C, S, K)."""
+        kl = kl_categorical(post[..., None, :, :], prior)  # (..., C)
+        return -torch.logsumexp(log_weights - kl, -1)  # (...)
+
+    def kl_losses(self, post, h, free_bits):
+        """RSSM.kl_losses with the mixture's KL bound in place of the factorised KL."""
+        log_weights, prior = self.prior(h)  # (B, T, C), (B, T, C, S, K)
+        dyn = self.kl(post.detach(), log_weights, prior).clamp(min=free_bits)  # (B, T)
+        rep = self.kl(post, log_weights.detach(), prior.detach()).clamp(min=free_bits)  # (B, T)
+        return dyn.mean(), rep.mean()
 
 
 if __name__ == "__main__":
