@@ -137,19 +137,6 @@ def read_teleports(sentence: str):
     return None if match is None else re.findall(_TELEPORT_USE, match.group(1))
 
 
-_TELEPORT_USE_ANYWHERE = re.compile(rf"take the ({'|'.join(TELEPORTERS)}) teleporter to"
-                                    rf"(?: the ({'|'.join(REGIONS)})(?= |$))?")
-
-
-def read_teleports_as_the_authors(sentence: str):
-    """The paper's authors' reading (their evaluation.py): every "take the T teleporter to" that follows T's own
-    room ("the blue room then ..."), whatever the rest of the sentence says, with the region named next, or None
-    where no region follows (a wrong outcome of T). A sentence naming no teleporter says nothing about any;
-    read_teleports makes a sentence that does not parse whole count against all."""
-    return [(m[1], m[2]) for m in _TELEPORT_USE_ANYWHERE.finditer(sentence)
-            if sentence[:m.start()].endswith(f"the {TELEPORTERS[m[1]][1]} room then ")]
-
-
 # ---------------------------------------------------------------------------------------------------------
 # Crafter: where the agent walks (net compass direction), then everything it does, in time order with
 # counts (an item collected and then used is still said), the creatures it comes next to, health lost (and

@@ -74,7 +74,6 @@ def flag(default, help_text, saved=False, **kw):
     """A Config field: its command-line flag's help text, and whether a checkpoint must match it (saved)."""
     return field(default=default, metadata={"help": help_text, "saved": saved, **kw})
 
-
 ENV_DEFAULTS = {"babyai": {"horizon": 31, "eval_episodes": 10},  # a flag given always wins
                 "teleport": {"horizon": 15, "eval_episodes": 15},
                 # windows up to 16 cut a 16 x 64 chunk into ~130: the translator trains on nearly all of them, as the
@@ -90,7 +89,6 @@ PAPER_SCALE = {"deter": 2048, "hidden": 768, "cnn_depth": 64, "stoch": 32, "clas
                "heads": 2, "ff": 256, "train_every": 2, "env_steps": 1_000_000, "eval_steps": 50_000}
 ONLINE_ONLY, OFFLINE_ONLY = ("env_steps", "prefill", "train_every", "horizon", "actor_lr", "critic_lr", "entropy",
                              "gamma", "lam"), ("explore_steps", "updates")
-
 
 @dataclass
 class Config:
@@ -174,12 +172,10 @@ class Config:
     tvd_plans: int = flag(30, "teleport: plans with sampled latents drawn from each start state")
     log_every: int = flag(50, "updates between metric lines")
 
-
 SAVED = tuple(f.name for f in dataclasses.fields(Config) if f.metadata["saved"])
 # What a saved world model, or an online run, was trained with; a checkpoint that differs is not reused.
 WORLD_MODEL_KEYS = tuple(k for k in SAVED if k not in ONLINE_ONLY)
 ONLINE_KEYS = tuple(k for k in SAVED if k not in OFFLINE_ONLY)
-
 
 def parse_config(argv=None) -> Config:
     # prog: called in-process (a test, a notebook) argparse would name the caller, not this file
@@ -210,7 +206,6 @@ def parse_config(argv=None) -> Config:
         if not ok:
             parser.error(message)
     return cfg
-
 
 
 # ==== 2. Math helpers ==================================================================================
@@ -1477,6 +1472,7 @@ def tvd_summary(final):
     return (f"final TVD {final['tvd']:.3f} (episodes averaged, as the paper's authors; a perfect model with as many "
             f"plans: {final['floor']:.3f}), evaluation return {final['return']:.2f}")
 
+
 # ==== 10. Experiments: one table row per environment, Algorithm 1 as one loop, the BabyAI phases, main() ====
 
 @dataclass
@@ -1494,7 +1490,6 @@ class EnvSpec:
     figure: str = ""  # online: the file of the run's figure, drawn by plot(evaluation rows, path, title)
     plot: Callable = None
     headline: str = ""  # online: the evaluation's main figure, shown on the progress bar
-
 
 ENVS = {
     "babyai": EnvSpec(make=lambda cfg: envs.make_env("babyai", cfg.layout_seed), narrate=narrators.narrate_babyai,
@@ -1521,7 +1516,6 @@ ENVS = {
 }
 RESUME = "resume.pt"  # the training state a killed run goes on from, removed when the run finishes
 
-
 def run_files(spec: EnvSpec):
     """The files of a run directory (final checkpoint, metric lines, figure) and the settings it must match."""
     return (dict(checkpoint="somniloquy.pt", metrics="metrics.jsonl", figure=spec.figure, keys=ONLINE_KEYS)
@@ -1529,10 +1523,8 @@ def run_files(spec: EnvSpec):
             else dict(checkpoint="world_model.pt", metrics="wm_metrics.jsonl", figure="wm_losses.png",
                       keys=WORLD_MODEL_KEYS))
 
-
 def make_world_model(spec: EnvSpec, env, cfg: Config):
     return WorldModel(spec.obs_pair, env.observation_space, env.action_space.n, spec.vocab, cfg).to(cfg.device)
-
 
 class Run:
     """What Algorithm 1 trains and keeps: world model + translator, its optimiser, the actor-critic (online), the
@@ -1604,7 +1596,6 @@ class Run:
                                 explore_s=self.explore_s, train_s=self.train_s, **ac),
                     os.path.join(self.run_dir, RESUME))
 
-
 def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
     """Algorithm 1 for every environment. After the random data of ``Run``, online environments act one env
     step at a time with the current policy (lines 2-8) and update every ``train_every`` steps; BabyAI never
@@ -1645,7 +1636,6 @@ def train(cfg: Config, spec: EnvSpec, run_dir, state=None):
     bar.close()
     return finish_training(run, start)
 
-
 def finish_training(run: Run, start):
     """The run's figure, then its final checkpoint (the resume state has served): the model, checkpoint, path."""
     cfg, spec, files = run.cfg, run.spec, run_files(run.spec)
@@ -1665,7 +1655,6 @@ def finish_training(run: Run, start):
     print(f"saved {path}; random data {run.explore_s:.0f} s, training {train_s:.0f} s")
     return run.wm, ckpt, path
 
-
 def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
     """How well the reward-free world model translates held-out windows (measured once, kept in the checkpoint)."""
     if "report" not in ckpt:
@@ -1676,8 +1665,7 @@ def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
         heldout = {k: np.stack([ep[k] for ep in episodes]) for k in episodes[0]}  # (B, T, ...)
         ckpt["report"] = {**evaluate_translation(wm, heldout, spec.narrate, cfg, heldout_rng), **ckpt["timing"]}
         save_atomic(ckpt, path)
-        with open(os.path.join(os.path.dirname(path), "wm_report.json"), "w") as file:
-            json.dump(ckpt["report"], file, indent=2)
+        write_json(ckpt["report"], os.path.join(os.path.dirname(path), "wm_report.json"))
     report = ckpt["report"]
     kinds = (("posterior", "posterior latents"), ("prior", "imagined latents (open loop)"))
     for name, _ in kinds:
@@ -1688,7 +1676,6 @@ def world_model_report(cfg: Config, spec: EnvSpec, wm, ckpt, path):
         print(f"translation exact match {100 * report[name]['exact_match']:.1f}%, BLEU-4 {report[name]['bleu4']:.2f} "
               f"on {report['windows']} held-out windows, {what}" + (f" (by window length {lengths})" * bool(lengths)))
 
-
 def goal_reward(cfg: Config, wm, goal_obj, wm_path, rng):
     """The reward function (wm, feats, goal_ids) -> reward, cont that ``--reward`` names."""
     if cfg.reward != "extrinsic":
@@ -1698,10 +1685,8 @@ def goal_reward(cfg: Config, wm, goal_obj, wm_path, rng):
     print(f"extrinsic reward head trained on {replay_path} (goal test true on {100 * rate:.2f}% of steps)")
     return functools.partial(extrinsic_reward, head)
 
-
 def goal_reached(info, goal_obj):
     return envs.babyai_goal_reached(info["narrator_state"], *goal_obj)
-
 
 def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
     """Section 6.1.2, second half (Algorithm 2): a fresh actor-critic for one goal, trained only inside the
@@ -1741,13 +1726,11 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
               "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plan_texts(plans),
               "policy_s": round(time.time() - start, 1)}
     save_atomic(saved_model(cfg, [f.name for f in dataclasses.fields(Config)], ac=ac), os.path.join(out_dir, "policy.pt"))
-    with open(os.path.join(out_dir, "report.json"), "w") as file:
-        json.dump(report, file, indent=2)
+    write_json(report, os.path.join(out_dir, "report.json"))
     print_plans(plans)
     print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f}; policy, metrics and success.png in {out_dir}")
     print(f"real success {real}/{cfg.eval_episodes}")
     return report
-
 
 def online_report(cfg: Config, spec: EnvSpec, wm, ckpt, path, trained):
     """The environment's final evaluation (that of training, or, for a reused run, rerun from the same seed: other
@@ -1763,14 +1746,12 @@ def online_report(cfg: Config, spec: EnvSpec, wm, ckpt, path, trained):
     plot_plans(plans, os.path.join(run_dir, "plans.png"), "what the agent said before acting, and what then happened")
     scored = "plan_bleu4" in final  # deterministic: the evaluation scored its plans; stochastic: only informative
     report = {"plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), **final, "example_plans": plan_texts(plans)}
-    with open(os.path.join(run_dir, "report.json"), "w") as file:
-        json.dump(report, file, indent=2)
+    write_json(report, os.path.join(run_dir, "report.json"))
     print_plans(plans[:4], "" if scored else "(stochastic: they may differ)")
     if not scored:
         print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f} (informative: outcomes are random)")
     print(f"report.json, metrics.jsonl, {spec.figure} and plans.png in {run_dir}")
     print(spec.summary(final))
-
 
 def check_goal(cfg: Config, spec: EnvSpec):
     """The goal normalised to the narrator's words, or a one-line error naming the goals on offer."""
@@ -1778,13 +1759,11 @@ def check_goal(cfg: Config, spec: EnvSpec):
     goal = narrators.normalise(cfg.goal)
     if goal in offered:
         return goal, None
-    said = "--goal is empty" if not goal else f"the narrator can never say {goal!r} in layout {cfg.layout_seed}"
-    return None, f"error: {said}; this layout offers: {', '.join(offered)}"
-
+    problem = "--goal is empty" if not goal else f"the narrator can never say {goal!r} in layout {cfg.layout_seed}"
+    return None, f"error: {problem}; this layout offers: {', '.join(offered)}"
 
 def interrupted(signum, frame):
     raise KeyboardInterrupt  # SIGTERM ends a run the way Ctrl-C does
-
 
 def main(argv=None):
     cfg = parse_config(argv)
@@ -1828,7 +1807,6 @@ def main(argv=None):
     return 0
 
 
-
 # ==== 11. Plumbing: metric rows, plots, checkpoints ====================================================
 
 class MetricLog:
@@ -1851,6 +1829,10 @@ class MetricLog:
         self.rows = list(rows)
         with open(self.path, "w") as file:
             file.writelines(json.dumps(r) + "\n" for r in self.rows)
+
+def write_json(obj, path):
+    with open(path, "w") as file:
+        json.dump(obj, file, indent=2)
 
 def pyplot():
     import matplotlib  # imported when a figure is drawn: a run that draws none starts faster
@@ -1928,7 +1910,6 @@ def save_final(ckpt, path):
     save_atomic(ckpt, path)
     if os.path.exists(os.path.join(os.path.dirname(path), RESUME)):
         os.remove(os.path.join(os.path.dirname(path), RESUME))
-
 
 def read_checkpoint(path, device):
     try:
@@ -2011,7 +1992,8 @@ class MixturePriorRSSM(RSSM):
     def prior(self, h):
         """Log-weights (..., C) of the components and each one's log-probabilities (..., C, S, K)."""
         out = self.prior_net(h)  # (..., C + C*S*K)
-        return self.log_weights(out), self.log_probs(out[..., self.C:]).unflatten(-2, (self.C, self.S))  # (..., C, S, K)
+        groups = self.log_probs(out[..., self.C:]).unflatten(-2, (self.C, self.S))  # (..., C, S, K)
+        return self.log_weights(out), groups
 
     def sample_prior(self, h, generator=None):
         """A component c ~ p(c | h), then its groups; only the drawn component is normalised, so imagination, which
