@@ -1725,7 +1725,8 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
                                                  if r.get("real_success") == cfg.eval_episodes), None),
               "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plan_texts(plans),
               "policy_s": round(time.time() - start, 1)}
-    save_atomic(saved_model(cfg, [f.name for f in dataclasses.fields(Config)], ac=ac), os.path.join(out_dir, "policy.pt"))
+    every_setting = [f.name for f in dataclasses.fields(Config)]
+    save_atomic(saved_model(cfg, every_setting, ac=ac), os.path.join(out_dir, "policy.pt"))
     write_json(report, os.path.join(out_dir, "report.json"))
     print_plans(plans)
     print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f}; policy, metrics and success.png in {out_dir}")
