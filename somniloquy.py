@@ -261,12 +261,10 @@ def lambda_return(reward, cont, value, lam=0.95, gamma=0.997):
     return torch.stack(out[::-1], -1)  # (..., L)
 
 def mixed_precision(cfg):
-    """The context that the actor-critic's forward passes and online imagination run in: products of thousands of
-    rows. DreamerV3 computes in bfloat16 and keeps its parameters and distributions in float32; here torch.autocast
-    runs the matrix products in bfloat16, and every network output that parameterises a distribution is cast back
-    (the ``.float()`` calls), so softmaxes, samples, KLs and losses are float32; h stays float32 (bfloat16 *
-    float32 is float32). Where the rows are few (the world model's scan of 16, BabyAI's 64 imagined plans and
-    their decoding), the casts cost more than bfloat16 saves on 2 CPU cores (measured), so those stay float32."""
+    """DreamerV3's mixed precision, for the actor-critic and online imagination (products of thousands of rows):
+    matrix products in bfloat16; every output that parameterises a distribution is cast back (the ``.float()``
+    calls), so samples, KLs and losses are float32, and so is h. Where rows are few (the world model's scan, BabyAI's
+    64 plans) the casts cost more than bfloat16 saves on a CPU, so those stay float32."""
     device = torch.device(cfg.device).type
     native = (torch.cuda.is_bf16_supported() if device == "cuda" else torch.cpu._is_amx_tile_supported())
     on = cfg.precision == "bf16" or (cfg.precision == "auto" and native)

@@ -16,7 +16,6 @@ import argparse
 import functools
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -28,6 +27,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import envs  # noqa: E402
 import narrators  # noqa: E402
+import online_runs  # noqa: E402
 import somniloquy as S  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
@@ -69,13 +69,13 @@ def executed_steps_bleu(wm_path, goal, out_dir):
         imagined.append(feats)
         return S.plan_lengths_from_goal(wm, feats, goal_ids)
 
-    plans = S.evaluate_plans(spec.make(cfg), wm, actor, spec.narrate, cfg.horizon, plan_lengths, seed=(cfg.seed, 2),
-                             real_end=functools.partial(S.goal_reached, goal_obj=goal_obj))
+    plans, _ = S.evaluate_plans(spec.make(cfg), wm, actor, spec.narrate, cfg.horizon, plan_lengths, seed=(cfg.seed, 2),
+                                real_end=functools.partial(S.goal_reached, goal_obj=goal_obj))
     scores = []
     for plan, feats in zip(plans, imagined):
         n = plan["steps"] + 1  # the latent states of the steps executed
-        said = wm.vocab.decode(wm.translator.greedy(feats[:, :n], torch.tensor([n]))[0])
-        scores.append(S.sentence_bleu4(said, plan["narration"]))
+        sentence = S.translate(wm, feats[:, :n], torch.tensor([n]))[0]
+        scores.append(S.sentence_bleu4(sentence, plan["narration"]))
     return float(np.mean(scores))
 
 
@@ -124,7 +124,7 @@ def main():
     if not os.path.isfile(args.world_model):
         parser.error(f"{args.world_model} not found: run benchmark/world_model.py first")
     os.makedirs(OUT, exist_ok=True)
-    machine = f"{os.cpu_count()} CPU cores, {platform.processor() or platform.machine()}, torch {torch.__version__}"
+    machine = online_runs.machine()
     results = []
     for goal in GOALS:
         for method in METHODS:
