@@ -1724,7 +1724,7 @@ def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
               "plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), "plans": plan_texts(plans),
               "policy_s": round(time.time() - start, 1)}
     every_setting = [f.name for f in dataclasses.fields(Config)]
-    save_atomic(saved_model(cfg, every_setting, ac=ac), os.path.join(out_dir, "policy.pt"))
+    save_atomic(saved_model(cfg, every_setting, actor_critic=ac), os.path.join(out_dir, "policy.pt"))
     write_json(report, os.path.join(out_dir, "report.json"))
     print_plans(plans)
     print(f"plan-translation BLEU-4 {report['plan_bleu4']:.2f}; policy, metrics and success.png in {out_dir}")
@@ -1891,13 +1891,14 @@ def save_atomic(obj, path):
         if os.path.exists(path + ".tmp"):
             os.remove(path + ".tmp")
 
-def saved_model(cfg: Config, keys, wm=None, ac=None, **extra):
+def saved_model(cfg: Config, keys, wm=None, actor_critic=None, **extra):
     """The one format of what a run saves: the settings it must match (``keys``), the weights of the world model
     and translator and of the actor-critic where given, and anything else the run keeps (``extra``). A world model,
     an online run and a policy are saved so; the resume state of an interrupted run adds its training state."""
     return {"settings": {k: getattr(cfg, k) for k in keys},
             **({"state_dict": wm.state_dict(), "vocab": wm.vocab.words} if wm is not None else {}),
-            **({"actor": ac.actor.state_dict(), "critic": ac.critic.state_dict()} if ac is not None else {}), **extra}
+            **({"actor": actor_critic.actor.state_dict(), "critic": actor_critic.critic.state_dict()}
+               if actor_critic is not None else {}), **extra}
 
 def as_tensors(arrays):
     """numpy arrays as tensors sharing their memory: torch.save writes a tensor's bytes straight into the file, while a
@@ -1952,7 +1953,8 @@ def find_run(cfg: Config, run_dir, final_name, keys):
     if os.path.exists(resume):
         try:
             state = read_checkpoint(resume, cfg.device)
-            diff = settings_diff(state["settings"], cfg, keys)
+            diff = settings_diff(state["settings"], cfg, keys) if "state_dict" in state else [
+                "it was written by an older version of somniloquy.py"]
         except CheckpointMismatch as e:
             state, diff = None, [str(e)]
         if not diff:

@@ -9,6 +9,7 @@ import io
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -92,56 +93,75 @@ def test_lambda_return_by_hand():
     assert torch.allclose(out, torch.tensor([R0, R1, R2]))
 
 
-def one_component(logits):
-    """Group logits (..., S, K) as RSSM.prior returns them with one component: log-weights (..., 1), (..., 1, S, K)."""
-    return torch.zeros(*logits.shape[:-2], 1), logits[..., None, :, :]
+def tiny_rssm(kind, stoch=4, classes=5, uniform_prior=True, **kw):
+    """A tiny RSSM: DreamerV3's ("dreamerv3") or the mixture prior of one component ("mixture", which must be the
+    same model). ``uniform_prior``: the prior net's output layer zeroed, so the prior is uniform whatever h."""
+    args = (6, 3)
+    sizes = dict(deter=8, stoch=stoch, classes=classes, hidden=8, **kw)
+    rssm = S.MixturePriorRSSM(*args, **sizes, components=1) if kind == "mixture" else S.RSSM(*args, **sizes)
+    if uniform_prior:
+        torch.nn.init.zeros_(rssm.prior_net[-1].weight), torch.nn.init.zeros_(rssm.prior_net[-1].bias)
+    return rssm
 
 
-def test_free_bits_clip_small_kl_and_pass_large_kl():
-    same = torch.zeros(2, 3, 4, 5)
-    dyn, rep = S.kl_losses(same.clone().requires_grad_(), one_component(same.clone().requires_grad_()), free_bits=1.0)
+def group_prior(rssm, h):
+    """The prior's log-probabilities of the S groups (..., S, K); a one-component mixture's of its component."""
+    prior = rssm.prior(h)
+    return prior[1][..., 0, :, :] if isinstance(prior, tuple) else prior
+
+
+KINDS = ["dreamerv3", "mixture"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_free_bits_clip_small_kl_and_pass_large_kl(kind):
+    rssm, h = tiny_rssm(kind), torch.zeros(1, 1, 8)
+    uniform = torch.full((2, 3, 4, 5), -math.log(5))  # the prior itself: KL 0, clipped up to the free bits
+    dyn, rep = rssm.kl_losses(uniform.clone().requires_grad_(), h.expand(2, 3, -1), free_bits=1.0)
     assert dyn.item() == pytest.approx(1.0) and rep.item() == pytest.approx(1.0)
     post = torch.zeros(1, 1, 4, 5)
-    post[..., 0] = 10.0  # nearly one-hot posterior against a uniform prior: KL ~ 4 * log 5 > 1
-    prior = torch.zeros(1, 1, 4, 5, requires_grad=True)
-    dyn, _ = S.kl_losses(post, one_component(prior), free_bits=1.0)
+    post[..., 0] = 10.0
+    post = post.log_softmax(-1)  # nearly one-hot posterior against a uniform prior: KL ~ 4 * log 5 > 1
+    dyn, _ = rssm.kl_losses(post, h, free_bits=1.0)
     assert dyn.item() > 1.0
     dyn.backward()
-    assert prior.grad.abs().sum() > 0
-    small = torch.zeros(1, 1, 4, 5, requires_grad=True)
-    dyn, _ = S.kl_losses(post * 0.01, one_component(small), free_bits=1.0)  # KL below the free bits: no gradient
-    dyn.backward()
-    assert small.grad.abs().sum() == 0
-    # separate free bits: at 0 the dynamics term passes a KL of 0.09 nats on, the representation term clips it
-    near = torch.zeros(1, 1, 4, 5, requires_grad=True)
-    dyn, rep = S.kl_losses((post * 0.01).requires_grad_(), one_component(near), free_bits=1.0, free_bits_dyn=0.0)
-    assert 0 < dyn.item() < 0.1 and rep.item() == pytest.approx(1.0)
-    dyn.backward()
-    assert near.grad.abs().sum() > 0
+    assert rssm.prior_net[-1].bias.grad.abs().sum() > 0
+    rssm.zero_grad()
+    near = (post.exp() * 0.01).log_softmax(-1).requires_grad_()  # KL below the free bits: no gradient
+    dyn, rep = rssm.kl_losses(near, h, free_bits=1.0)
+    (dyn + rep).backward()
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in rssm.prior_net.parameters())
+    assert near.grad is None or near.grad.abs().sum() == 0
 
 
-def test_kl_balancing_trains_the_prior_with_l_dyn_the_posterior_with_l_rep_and_clips_each_step():
+@pytest.mark.parametrize("kind", KINDS)
+def test_kl_balancing_trains_the_prior_with_l_dyn_the_posterior_with_l_rep_and_clips_each_step(kind):
     torch.manual_seed(0)
-    raw_post, raw_prior = torch.randn(2, 3, 4, 5, requires_grad=True), torch.randn(2, 3, 4, 5, requires_grad=True)
-    post, prior = raw_post.log_softmax(-1), raw_prior.log_softmax(-1)  # normalised, as RSSM.logits gives them
-    dyn, rep = S.kl_losses(post, one_component(prior), free_bits=0.0)
+    rssm = tiny_rssm(kind, uniform_prior=False)
+    h, raw_post = torch.randn(2, 3, 8), torch.randn(2, 3, 4, 5, requires_grad=True)
+    post = raw_post.log_softmax(-1)  # normalised, as RSSM.log_probs gives them
+    dyn, rep = rssm.kl_losses(post, h, free_bits=0.0)
+    prior = group_prior(rssm, h)  # (2, 3, 4, 5), a different prior at every step
     kl = (post.exp() * (post - prior)).sum((-2, -1)).mean()  # KL(post || prior) by its definition
-    assert dyn.item() == pytest.approx(kl.item()) and rep.item() == pytest.approx(kl.item())
-    for loss, trained, frozen in ((dyn, raw_prior, raw_post), (rep, raw_post, raw_prior)):
-        grads = torch.autograd.grad(loss, (trained, frozen), retain_graph=True, allow_unused=True)
-        assert grads[0].abs().sum() > 0  # L_dyn trains the prior, L_rep the posterior ...
-        assert grads[1] is None or grads[1].abs().sum() == 0  # ... and neither the other (the stop-gradients)
-    # free bits clip each step's KL, then average: steps of KL 0 and ~3.2 nats give (1 + 3.2) / 2, not max(1.6, 1)
+    assert dyn.item() == pytest.approx(kl.item(), rel=1e-5) and rep.item() == pytest.approx(kl.item(), rel=1e-5)
+    prior_params = list(rssm.prior_net.parameters())
+    for loss, trained, frozen in ((dyn, prior_params, [raw_post]), (rep, [raw_post], prior_params)):
+        grads = torch.autograd.grad(loss, trained + frozen, retain_graph=True, allow_unused=True)
+        assert sum(g.abs().sum() for g in grads[:len(trained)] if g is not None) > 0  # L_dyn trains the prior ...
+        assert all(g is None or g.abs().sum() == 0 for g in grads[len(trained):])  # ... and not the posterior
+    # free bits clip each step's KL, then average: steps of KL 0 and ~6 nats give (1 + 6) / 2, not max(3, 1)
     post = torch.zeros(1, 2, 4, 5)
-    post[0, 1, :, 0] = 10.0  # step 1 nearly one-hot against a uniform prior; step 0 equal to it
-    big = S.kl_categorical(post[0, 1], torch.zeros(4, 5)).item()
-    dyn, rep = S.kl_losses(post, one_component(torch.zeros(1, 2, 4, 5)), free_bits=1.0)
+    post[0, 1, :, 0] = 10.0  # step 1 nearly one-hot against the uniform prior; step 0 equal to it
+    post = post.log_softmax(-1)
+    uniform = tiny_rssm(kind)
+    big = S.kl_categorical(post[0, 1], torch.full((4, 5), -math.log(5))).item()
+    dyn, rep = uniform.kl_losses(post, torch.zeros(1, 2, 8), free_bits=1.0)
     assert big > 2.5 and dyn.item() == pytest.approx((1.0 + big) / 2) and rep.item() == pytest.approx((1.0 + big) / 2)
 
 
 def test_a_prior_mixture_samples_coherent_outcomes_and_its_kl_bound_is_exact_for_one_component():
     torch.manual_seed(0)
-    rssm = S.RSSM(6, 3, deter=8, stoch=4, classes=3, hidden=8, unimix=0.0, components=2)
+    rssm = S.MixturePriorRSSM(6, 3, deter=8, stoch=4, classes=3, hidden=8, unimix=0.0, components=2)
     torch.nn.init.zeros_(rssm.prior_net[-1].weight)
     outcomes = torch.tensor([[0, 1, 2, 0], [2, 2, 1, 1]])  # two outcomes spread over all 4 groups
     with torch.no_grad():  # equal weights, each component one outcome
@@ -155,153 +175,28 @@ def test_a_prior_mixture_samples_coherent_outcomes_and_its_kl_bound_is_exact_for
         independent.prior_net[-1].bias.copy_(torch.log(F.one_hot(outcomes, 3).float().mean(0) + 1e-9).flatten())
     z = independent.sample_prior(torch.zeros(4000, 8)).unflatten(-1, (4, 3)).argmax(-1)
     assert (z[:, None] == outcomes).all(-1).any(-1).float().mean() < 0.15  # mostly chimeras: 2 * (1/2)^4 = 1/8
-    post = torch.randn(5, 4, 3)
-    logits = torch.randn(5, 4, 3).log_softmax(-1)
-    assert torch.allclose(S.kl_mixture(post, *one_component(logits)), S.kl_categorical(post, logits))
+    post, logits = torch.randn(5, 4, 3).log_softmax(-1), torch.randn(5, 4, 3).log_softmax(-1)
+    assert torch.allclose(S.MixturePriorRSSM.kl(post, torch.zeros(5, 1), logits[:, None]), S.kl_categorical(post, logits))
     weights, both = rssm.prior(torch.zeros(5, 8))  # (5, 2), (5, 2, 4, 3)
+    assert weights.exp().sum(-1).tolist() == pytest.approx([1.0] * 5) and both.shape == (5, 2, 4, 3)
     target = both[:, 0].detach().clone()  # the posterior is component 0: the bound's KL is ~ log 2
-    assert S.kl_mixture(target, weights, both).tolist() == pytest.approx([np.log(2)] * 5, abs=1e-3)
-
-
-def test_free_bits_on_the_groups_alone_keep_training_the_outcome_weights():
-    """The deterministic-step case of issue 11: the posterior is exactly component 0, which holds 60% of the weight.
-    The mixture's KL is -log 0.6 = 0.51 nat, under the free bits: clipped whole, nothing moves the weights, and 40%
-    of the prior's samples come from the other component. Clipped on the groups only, the weights learn."""
-    post = torch.zeros(3, 4, 5)
-    post[..., 0] = 6.0
-    post = post.log_softmax(-1)  # (3, S=4, K=5)
-    other = torch.zeros(3, 4, 5)
-    other[..., 1] = 6.0
-    group_logits = torch.stack([post, other.log_softmax(-1)], 1)  # (3, C=2, 4, 5): component 0 is the posterior
-    raw = torch.tensor([[0.6, 0.4]]).log().repeat(3, 1).requires_grad_()  # (3, 2)
-    mixture = lambda: (raw.log_softmax(-1), group_logits)  # noqa: E731
-    groups, outcome = S.kl_mixture_parts(post, *mixture())
-    assert torch.allclose(groups + outcome, S.kl_mixture(post, *mixture()), atol=1e-5)
-    assert outcome.tolist() == pytest.approx([-np.log(0.6)] * 3, abs=0.01)
-    dyn, _ = S.kl_losses(post[:, None], tuple(x[:, None] for x in mixture()), free_bits=1.0)
-    dyn.backward()
-    assert raw.grad.abs().sum() == 0  # today's default: no gradient at all
-    dyn, _ = S.kl_losses(post[:, None], tuple(x[:, None] for x in mixture()), free_bits=1.0, free_bits_on="groups")
-    raw.grad = None
-    dyn.backward()
-    assert (raw.grad[:, 0] < 0).all()  # gradient descent raises component 0's weight
-    one = (torch.randn(3, 4, 5) * 3).requires_grad_()  # with one component the two settings are the same loss
-    for fb in (0.0, 1.0, 20.0):
-        a, b = (S.kl_losses(post[:, None], one_component(one[:, None]), fb, free_bits_on=on)[0] for on in
-                ("mixture", "groups"))
-        assert a.item() == pytest.approx(b.item(), abs=1e-5)
-        ga, = torch.autograd.grad(a, one)
-        gb, = torch.autograd.grad(b, one)
-        assert torch.allclose(ga, gb, atol=1e-6)
-
-
-def test_relaxed_winner_takes_all_moves_the_components_that_lose_and_still_bounds_the_kl():
-    torch.manual_seed(0)
-    post = torch.randn(3, 4, 5).log_softmax(-1)  # (3, S, K)
-    far = torch.randn(3, 4, 5).mul(4).log_softmax(-1)  # a component no posterior is near
-    group_logits = torch.stack([post, far], 1).requires_grad_()  # (3, C=2, 4, 5): component 0 is the posterior
-    weights = torch.tensor([[0.5, 0.5]]).log().repeat(3, 1)  # (3, 2)
-    tight = S.kl_mixture(post, weights, group_logits)  # (3,)
-    losing = {}
-    for relax in (0.0, 0.1):
-        dyn, _ = S.kl_losses(post[:, None], (weights[:, None], group_logits[:, None]), free_bits=0.0, relax=relax)
-        grad, = torch.autograd.grad(dyn, group_logits)
-        losing[relax] = grad[:, 1].abs().sum().item()
-        assert dyn.item() >= tight.mean().item() - 1e-5  # every r bounds the KL from above
-    assert losing[0.1] > 50 * losing[0.0]  # the tightest bound moves only the winner; the relaxed one both
-    assert S.parse_config([]).relaxed_wta == 0.0 and S.parse_config(["--env", "teleport"]).relaxed_wta == 0.05
-
-
-def test_the_relaxation_decays_to_the_tightest_bound_by_its_env_step_in_the_online_update(tmp_path, monkeypatch):
-    cfg = tiny_config(*TINY_TELEPORT, "--relaxed-wta", "0.4", "--relaxed-wta-steps", "1000")
-    assert [S.relaxation(cfg, s) for s in (0, 250, 1000, 5000)] == pytest.approx([0.4, 0.3, 0.0, 0.0])
-    constant = tiny_config(*TINY_TELEPORT, "--relaxed-wta", "0.4", "--relaxed-wta-steps", "0")
-    assert S.relaxation(constant, 5000) == 0.4  # 0 steps: it stays
-    seen, kl_losses = [], S.kl_losses
-    monkeypatch.setattr(S, "kl_losses", lambda *a: seen.append(a[-1]) or kl_losses(*a))
-    run = S.Run(cfg, S.ENVS["teleport"], str(tmp_path))
-    for step in (250, 1000):
-        run.step = step
-        run.update()
-    assert seen == pytest.approx([0.3, 0.0])  # the online update scores L_dyn at the env step's share
-
-
-def test_a_nonsaturating_prior_moves_a_component_that_gives_the_posteriors_class_nothing():
-    """Issue 11: the 1%-mixed prior's gradient vanishes on a class it gives ~0; --nonsaturating-prior keeps every
-    value and takes the raw log-softmax's gradient, so the KL pulls such a component towards the posterior."""
-    pinned = {}
-    for nonsaturating in (False, True):
-        torch.manual_seed(0)
-        rssm = S.RSSM(6, 3, deter=8, stoch=2, classes=4, hidden=8, components=2, nonsaturating=nonsaturating)
-        torch.nn.init.zeros_(rssm.prior_net[-1].weight)
-        with torch.no_grad():  # component 1 gives class 0 of group 0 e^-30 of the mass, the posterior all of it
-            rssm.prior_net[-1].bias.zero_()[2 + 8] = -30.0  # weights (2), then component 0's groups (8), then 1's
-        weights, logits = rssm.prior(torch.zeros(1, 8))  # (1, 2), (1, 2, 2, 4)
-        post = torch.tensor([[[1.0, 0, 0, 0], [0, 1.0, 0, 0]]]).mul(30).log_softmax(-1)  # (1, S=2, K=4)
-        kl = S.kl_categorical(post[:, None], logits)  # (1, C=2)
-        grad, = torch.autograd.grad(kl[0, 1], rssm.prior_net[-1].bias)
-        pinned[nonsaturating] = (kl.detach(), grad[2 + 8].item(), weights.detach())
-    (kl_a, grad_a, w_a), (kl_b, grad_b, w_b) = pinned[False], pinned[True]
-    assert torch.equal(kl_a, kl_b) and torch.equal(w_a, w_b)  # the same values
-    assert kl_a[0, 1] - kl_a[0, 0] == pytest.approx(math.log(0.25 / (0.01 / 4)), rel=1e-4)  # the floor: u / K
-    assert abs(grad_a) < 1e-9 and grad_b == pytest.approx(-1.0, abs=1e-3)  # saturated; pulled at full strength
-    assert not S.parse_config([]).nonsaturating_prior and S.parse_config(["--env", "teleport"]).nonsaturating_prior
+    assert rssm.kl(target, weights, both).tolist() == pytest.approx([np.log(2)] * 5, abs=1e-3)
+    # one component: the same model as DreamerV3's RSSM with the same weights, the same two losses and gradients
+    torch.manual_seed(1)
+    one, plain = tiny_rssm("mixture", uniform_prior=False), tiny_rssm("dreamerv3")
+    state, last = one.state_dict(), f"prior_net.{len(one.prior_net) - 1}"
+    for key in (last + ".weight", last + ".bias"):
+        state[key] = state[key][1:]  # the one log-weight first, then the groups' logits
+    plain.load_state_dict(state)
+    h, post = torch.randn(2, 3, 8), torch.randn(2, 3, 4, 5).log_softmax(-1)
+    for free_bits in (0.0, 5.0):
+        losses = [torch.stack(m.kl_losses(post, h, free_bits)) for m in (one, plain)]
+        assert torch.allclose(*losses, atol=1e-5)
+    grads = [torch.autograd.grad(m.kl_losses(post, h, 0.0)[0], m.prior_net[0].weight)[0] for m in (one, plain)]
+    assert torch.allclose(*grads, atol=1e-6) and grads[0].abs().sum() > 0
 
 
 # --- RSSM ------------------------------------------------------------------------------------------------
-
-def test_the_autoregressive_prior_samples_what_it_scores_and_learns_coherent_outcomes():
-    """Issue 11: p(z'|h) = prod_s p(z'_s | h, z'_<s). Its group-by-group sampling must draw each joint outcome with
-    the probability its teacher-forced logits give (all 2^3 outcomes enumerated); group s's logits must not read
-    z_>=s; the summed conditional KLs at z ~ q must average to the exact KL(q || p); and trained on two outcomes
-    spread over every group, it samples them whole where independent groups make chimeras."""
-    torch.manual_seed(0)
-    rssm = S.RSSM(6, 3, deter=8, stoch=3, classes=2, hidden=8, unimix=0.0, autoregressive=16)
-    torch.nn.init.normal_(rssm.ar_out.weight, std=2.0)
-    torch.nn.init.normal_(rssm.ar_in.weight, std=2.0)
-    h = torch.randn(1, 8)
-    every = torch.cartesian_prod(*[torch.arange(2)] * 3)  # (8, 3) every joint outcome
-    onehot = F.one_hot(every, 2).float().flatten(-2)  # (8, 6)
-    with torch.no_grad():
-        _, logits = rssm.prior(h.expand(8, -1), onehot)  # (8, 1, 3, 2) each group given the groups before it
-        p = logits[:, 0].log_softmax(-1).gather(-1, every[..., None]).sum((-2, -1)).exp()  # (8,) p(outcome)
-        drawn = rssm.sample_prior(h.expand(40_000, -1)).unflatten(-1, (3, 2)).argmax(-1)  # (40000, 3)
-    freq = (drawn[:, None] == every).all(-1).float().mean(0)  # (8,)
-    assert p.sum().item() == pytest.approx(1.0, abs=1e-5)
-    assert freq.tolist() == pytest.approx(p.tolist(), abs=0.01)
-    assert (p.max() - p.min()).item() > 0.1  # the groups are not independent here: the test can tell
-    z = onehot[:1].clone().requires_grad_()
-    _, logits = rssm.prior(h, z)
-    for s in range(3):  # group s's logits read z_<s only
-        grad, = torch.autograd.grad(logits[0, 0, s].sum(), z, retain_graph=True)
-        assert grad[0, 2 * s:].abs().sum() == 0 and (s == 0 or grad[0, :2 * s].abs().sum() > 0)
-    post = torch.randn(3, 2).log_softmax(-1)  # q: independent groups
-    q = post.expand(8, -1, -1).gather(-1, every[..., None]).sum((-2, -1)).exp()  # (8,)
-    exact = (q * (q.log() - p.log())).sum()
-    with torch.no_grad():
-        estimate = S.kl_categorical(post, rssm.prior(h.expand(8, -1), onehot)[1][:, 0])  # (8,) at each z_<s
-    assert (q * estimate).sum().item() == pytest.approx(exact.item(), abs=1e-5)
-
-    outcomes = torch.tensor([[0, 1, 2, 0], [2, 2, 1, 1]])  # two landings that differ in all 4 groups
-    for autoregressive in (16, 0):
-        torch.manual_seed(0)
-        rssm = S.RSSM(6, 3, deter=8, stoch=4, classes=3, hidden=8, unimix=0.0, autoregressive=autoregressive)
-        opt = torch.optim.Adam(rssm.parameters(), lr=0.03)
-        h = torch.zeros(64, 8)
-        for _ in range(300):
-            z = F.one_hot(outcomes.repeat(32, 1), 3).float()  # (64, 4, 3) the posterior samples, half each
-            post = torch.log(0.998 * z + 0.002 / 3)  # a sharp posterior at that landing
-            dyn, _ = S.kl_losses(post[:, None], tuple(x[:, None] for x in rssm.prior(h, z.flatten(-2))), 0.0)
-            opt.zero_grad(), dyn.backward(), opt.step()
-        with torch.no_grad():
-            drawn = rssm.sample_prior(torch.zeros(4000, 8)).unflatten(-1, (4, 3)).argmax(-1)
-        coherent = (drawn[:, None] == outcomes).all(-1)  # (4000, 2)
-        if autoregressive:
-            assert coherent.any(-1).float().mean() > 0.95
-            assert coherent.float().mean(0).tolist() == pytest.approx([0.5, 0.5], abs=0.05)
-        else:
-            assert coherent.any(-1).float().mean() < 0.2  # chimeras: 2 * (1/2)^4 = 1/8
-
 
 def test_is_first_resets_h_z_and_previous_action():
     torch.manual_seed(0)
@@ -507,6 +402,45 @@ def test_kv_cache_decoding_matches_full_recompute():
     assert (out == tokens[:, 1:].masked_fill(ended, PAD)).all()
 
 
+def test_translations_in_chunks_are_those_of_one_call_and_score_against_their_narrations():
+    torch.manual_seed(0)
+    wm, _ = tiny_world_model("babyai")
+    wm.eval()
+    feats, lengths = torch.randn(7, 5, wm.feat_size), torch.tensor([5, 3, 1, 4, 2, 5, 1])
+    whole = S.translate(wm, feats, lengths)
+    assert whole == [wm.vocab.decode(ids) for ids in wm.translator.greedy(feats, lengths)]
+    assert S.translate(wm, feats, lengths, chunk=3) == whole and len(whole) == 7
+    said = ["i will move around and go to the blue ball", "i will stay still", "i will turn in place"]
+    narrated = ["i will move around and go to the blue ball", "i will stay still and go to the red key",
+                "i will turn in place"]
+    bleu, exact = S.scores(said, narrated)
+    assert exact.tolist() == [True, False, True] and bleu[0] == pytest.approx(1.0)
+    assert bleu.tolist() == pytest.approx([S.sentence_bleu4(h, r) for h, r in zip(said, narrated)])
+
+
+def test_a_save_is_whole_or_not_at_all_arrays_as_npz_anything_else_by_torch(tmp_path, monkeypatch):
+    arrays = {"is_first": np.array([True, False]), "image": np.arange(12, dtype=np.uint8).reshape(2, 2, 3)}
+    S.save_atomic(arrays, str(tmp_path / "replay.npz"))
+    loaded = np.load(tmp_path / "replay.npz")
+    assert set(loaded.files) == set(arrays) and all(np.array_equal(loaded[k], v) for k, v in arrays.items())
+    S.save_atomic({"x": torch.ones(2)}, str(tmp_path / "model.pt"))
+    assert sorted(os.listdir(tmp_path)) == ["model.pt", "replay.npz"]  # no temporary file, no ".npz.npz"
+
+    def killed(*args, **kwargs):  # torch.save(obj, file), np.savez_compressed(file, **arrays): killed half-way
+        next(a for a in args if hasattr(a, "write")).write(b"half a checkpoint")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", killed)
+    monkeypatch.setattr(np, "savez_compressed", killed)
+    for obj, name in (({"x": torch.zeros(2)}, "model.pt"), ({"is_first": np.array([True])}, "replay.npz")):
+        with pytest.raises(KeyboardInterrupt):
+            S.save_atomic(obj, str(tmp_path / name))
+    monkeypatch.undo()
+    assert sorted(os.listdir(tmp_path)) == ["model.pt", "replay.npz"]  # the previous files kept, whole
+    assert torch.equal(torch.load(tmp_path / "model.pt")["x"], torch.ones(2))
+    assert np.array_equal(np.load(tmp_path / "replay.npz")["image"], arrays["image"])
+
+
 def test_translator_loss_buckets_equal_one_padded_batch():
     torch.manual_seed(0)
     translator = tiny_translator().eval()
@@ -566,30 +500,25 @@ def test_detached_translator_sends_no_gradient_into_the_rssm():
         assert (grad is None or grad.abs().sum() == 0) == detach
 
 
-def test_the_world_model_loss_trains_an_autoregressive_prior_at_the_posterior_sample():
+def test_the_world_model_loss_scores_a_mixture_prior_by_its_bound_and_trains_its_outcome_weights():
     rng = np.random.default_rng(0)
-    wm, cfg = tiny_world_model("babyai", "--prior-autoregressive", "8", "--free-bits", "0")  # 1 nat would clip it
+    wm, cfg = tiny_world_model("babyai", "--prior-components", "3", "--free-bits", "0")  # 1 nat would clip it
+    assert type(wm.rssm) is S.MixturePriorRSSM and wm.rssm.C == 3
     batch, windows, tokens = world_model_batch(wm, cfg, babyai_replay(100, rng), rng)
-    _, metrics, feat = S.world_model_loss(wm, batch, windows, tokens)
-    h, z = wm.rssm.split(feat)
-    assert torch.equal(wm.rssm.prior(h, z)[1], wm.rssm.prior(h, z.roll(1, 0))[1])  # it starts as independent groups
+    torch.manual_seed(1)
+    _, metrics, _ = S.world_model_loss(wm, batch, windows, tokens)
+    torch.manual_seed(1)
+    _, h, post = wm.observe(batch)  # the same draws
+    bound = wm.rssm.kl(post, *wm.rssm.prior(h)).mean()  # (B, T) -> the mixture's KL bound, averaged
+    assert metrics["loss/dyn"].item() == pytest.approx(bound.item(), rel=1e-5)
     metrics["loss/dyn"].backward()
-    assert wm.rssm.ar_out.weight.grad.abs().sum() > 0  # ... and the dynamics term trains the groups' couplings
-    torch.optim.Adam(wm.rssm.parameters(), lr=1e-2).step()
-    torch.manual_seed(1)
-    _, metrics, feat = S.world_model_loss(wm, batch, windows, tokens)
-    torch.manual_seed(1)
-    _, h, post = wm.observe(batch)  # the same draws: z is feat's
-    z = wm.rssm.split(feat)[1]
-    at_sample, elsewhere = (S.kl_losses(post, wm.rssm.prior(h, x), 0.0)[0].item() for x in (z, z.roll(1, 0)))
-    assert metrics["loss/dyn"].item() == pytest.approx(at_sample, rel=1e-5) and at_sample != pytest.approx(elsewhere)
-    with pytest.raises(ValueError, match="need the z"):
-        wm.rssm.prior(h)
+    assert wm.rssm.prior_net[-1].weight.grad[:3].abs().sum() > 0  # the outcome weights p(c | h) learn
 
 
-def test_mixed_precision_computes_products_in_bfloat16_and_distributions_in_float32():
+@pytest.mark.parametrize("prior", [[], ["--prior-components", "2"]], ids=["dreamerv3", "mixture"])
+def test_mixed_precision_computes_products_in_bfloat16_and_distributions_in_float32(prior):
     rng = np.random.default_rng(0)
-    wm, cfg = tiny_world_model("babyai", "--precision", "bf16")
+    wm, cfg = tiny_world_model("babyai", "--precision", "bf16", *prior)
     wm.eval()  # no dropout: both passes below see the same network
     batch, windows, tokens = world_model_batch(wm, cfg, babyai_replay(100, rng), rng)
     torch.manual_seed(0)
@@ -599,12 +528,15 @@ def test_mixed_precision_computes_products_in_bfloat16_and_distributions_in_floa
     with S.mixed_precision(cfg):
         _, mixed, _ = S.world_model_loss(wm, batch, windows, tokens)
         feat, h, post = wm.observe(batch)
-        weights, prior = wm.rssm.prior(h)
+        priors = wm.rssm.prior(h)  # log-probabilities; a mixture's, log-weights and log-probabilities
+        priors = list(priors) if isinstance(priors, tuple) else [priors]
         assert wm.rssm.gru.linear(torch.zeros(1, wm.rssm.gru.linear.in_features)).dtype == torch.bfloat16
-        outputs = [feat, h, post, weights, prior, wm.decoder.nll(feat, batch["obs"]), wm.reward(feat),
+        assert wm.rssm.prior_net(h).dtype == torch.bfloat16  # the products are bfloat16 ...
+        outputs = [feat, h, post, *priors, wm.rssm.sample_prior(h), *wm.rssm.kl_losses(post, h, cfg.free_bits),
+                   wm.decoder.nll(feat, batch["obs"]), wm.reward(feat),
                    wm.continues(feat), ac.actor.log_probs(feat), ac.critic(feat),
                    wm.translator(feat[:, :5], torch.tensor([5, 3]), tokens[:2, :4])]
-    assert all(x.dtype == torch.float32 for x in outputs)
+    assert all(x.dtype == torch.float32 for x in outputs)  # ... the distributions float32
     for key, value in full.items():  # the same losses, to bfloat16's precision
         assert mixed[key].dtype == torch.float32 and mixed[key].item() == pytest.approx(value.item(), rel=0.05), key
 
@@ -672,7 +604,7 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
 @pytest.mark.parametrize("args", [["--env", "atari"], ["--updates", "0"], ["--d-model", "30", "--heads", "4"],
                                   ["--explore-steps", "abc"], ["--env", "teleport", "--goal", "go to the blue ball"],
                                   ["--env", "teleport", "--tvd-plans", "0"],
-                                  ["--env", "teleport", "--prior-autoregressive", "64", "--prior-components", "4"],
+                                  ["--env", "teleport", "--prior-components", "0"],
                                   ["--env", "teleport", "--env-steps", "1000", "--prefill", "2000"],
                                   ["--world-model", os.path.abspath(__file__)]])  # a file that is no checkpoint
 def test_bad_input_exits_2_without_traceback_or_files(tmp_path, args):
@@ -913,37 +845,14 @@ def test_reading_teleports_back_from_sentences():
         assert read(garbled) is None
 
 
-def test_reading_teleports_as_the_paper_authors_read_them():
-    read, strict = narrators.read_teleports_as_the_authors, narrators.read_teleports
-    whole = ("i start in the blue room then take the blue teleporter to the purple room then take the right purple "
-             "teleporter to the right corridor and move towards the goal")
-    assert read(whole) == strict(whole) == [("blue", "purple room"), ("right purple", "right corridor")]
-    # what cannot be parsed whole: each named use still read, with no region where none follows
-    assert read("i start in the blue room then take the blue teleporter to the and reach the goal") == [("blue", None)]
-    assert read("i start in the blue room then take the blue teleporter to the blue room the goal") == [
-        ("blue", "blue room")]
-    assert read("i start in the purple room then take the left purple teleporter to the purple roomy") == [
-        ("left purple", None)]
-    assert read("garbled words") == read("i start in the blue room and stay as far from the goal") == []
-    assert read("i start in the middle corridor then take the blue teleporter to the green room and reach the goal") \
-        == []  # a use from outside the teleporter's room: the authors' code does not count it
-
-
-def test_a_sentence_naming_no_teleporter_counts_against_none_in_the_authors_reading():
-    right = "i start in the purple room then take the right purple teleporter to the {} and reach the goal"
-    sentences = [right.format("middle corridor"), right.format("right corridor"), "garbled words", "garbled words"]
-    # read whole, each unreadable sentence is one more outcome of probability 0 for every teleporter used
-    assert S.episode_averaged_tvd([[narrators.read_teleports(s) for s in sentences]]) == {
-        "right purple": pytest.approx(0.5 * (0.25 + 0.25 + 0.5))}
-    authors = [narrators.read_teleports_as_the_authors(s) for s in sentences]
-    assert S.episode_averaged_tvd([authors]) == {"right purple": pytest.approx(0.0)}
-    cut = authors + [narrators.read_teleports_as_the_authors(  # a use with no landing: wrong for that one only
-        "i start in the purple room then take the right purple teleporter to the")]
-    assert S.episode_averaged_tvd([cut]) == {"right purple": pytest.approx(0.5 * (2 * abs(1 / 3 - 1 / 2) + 1 / 3))}
+def pooled_tvd(readings):
+    """Per teleporter, the TVD of the landing frequencies of all ``readings`` pooled."""
+    return S.tvd_of_frequencies(S.landing_frequencies(readings))
 
 
 def teleport_tvd(sentences):
-    return S.tvd_of_readings([narrators.read_teleports(s) for s in sentences])
+    """The evaluation's TVD of one episode's plans: for one episode, the authors' aggregation pools its plans."""
+    return S.episode_averaged_tvd([[narrators.read_teleports(s) for s in sentences]])
 
 
 def test_teleport_tvd_on_a_hand_example():
@@ -970,19 +879,17 @@ def test_episode_averaged_tvd_averages_each_episodes_landing_frequencies_as_the_
     green_tvd = 0.5 * (abs(1 - 1 / 2) + 1 / 2)  # only episode 1 used it: all purple room vs 1/2, 1/2
     assert S.episode_averaged_tvd([first, second]) == {"blue": pytest.approx(blue_tvd),
                                                         "green": pytest.approx(green_tvd)}
-    pooled = S.tvd_of_readings(first + second)["blue"]  # 3 green room, 1 corridor, 1 unreadable of 5 per teleporter
+    pooled = pooled_tvd(first + second)["blue"]  # 3 green room, 1 corridor, 1 unreadable of 5 per teleporter
     assert pooled == pytest.approx(0.5 * (abs(3 / 5 - 1 / 3) + abs(1 / 5 - 1 / 3) + 1 / 3 + 1 / 5))
-    assert S.episode_averaged_tvd([first]) == S.tvd_of_readings(first)  # one episode: the pooled TVD
+    assert S.episode_averaged_tvd([first]) == pooled_tvd(first)  # one episode: the pooled TVD
 
 
 def test_tvd_summary_leads_with_the_episode_averaged_tvd():
-    final = {"tvd": 0.12, "floor": 0.03, "mean_tvd": 0.2, "floor_tvd": 0.1, "pooled_tvd": 0.11,
-             "pooled_floor_tvd": 0.02, "return": 0.87}
+    final = {"tvd": 0.12, "floor": 0.03, "return": 0.87}  # evaluate_tvd's figures the summary reads
     assert S.tvd_summary(final) == ("final TVD 0.120 (episodes averaged, as the paper's authors; a perfect model with "
-                                    "as many plans: 0.030), per start state 0.200 (perfect: 0.100), pooled over all "
-                                    "plans 0.110 (perfect: 0.020), evaluation return 0.87")
-    final["authors_reading"] = {"tvd": 0.09, "floor": 0.03, "per_teleporter": {}}
-    assert S.tvd_summary(final).endswith("return 0.87; 0.090 with the sentences read as the paper's authors read them")
+                                    "as many plans: 0.030), evaluation return 0.87")
+    assert S.tvd_summary({"tvd": None, "floor": None, "return": 0.5}) == (
+        "final TVD: none (no plan used a teleporter), evaluation return 0.50")
 
 
 def test_actor_critic_ignores_everything_after_a_terminal_state():
@@ -1104,10 +1011,15 @@ def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoint
     assert [r["env_steps"] for r in evals] == [300, 600]
     assert [r["updates"] for r in train] == [10, 20, 30, 40, 50]  # (600 - 200) / 8 updates, one line per 10
     assert all(0 <= r["return"] <= 1 for r in evals)
-    assert all(set(r["authors_reading"]) == {"tvd", "floor", "per_teleporter"} for r in evals)
-    replay = np.load(os.path.join(run_dir, "replay.npz"))  # kept for diagnoses after the fact (--keep-replay)
-    assert {"image", "action", "narrator_state", "is_first", "is_terminal"} <= set(replay.files)
-    assert replay["is_first"][0] and 200 < len(replay["is_first"]) <= 600 + replay["is_first"].sum()
+    tvd_keys = {"tvd", "per_teleporter", "floor", "unreadable", "return", "success", "examples"}
+    assert all(set(r) == {"env_steps", "updates", "time_s", *tvd_keys} for r in evals)  # evaluate_tvd's, no more
+    assert all(len(r["examples"]) <= 5 and all(isinstance(e, str) for e in r["examples"]) for r in evals)
+    assert all((r["tvd"] is None) == (r["floor"] is None) and 0 <= r["unreadable"] <= 1 for r in evals)  # None: unused
+    assert not os.path.exists(os.path.join(run_dir, "replay.npz"))  # an online run keeps its replay in resume.pt only
+    final = torch.load(os.path.join(run_dir, "somniloquy.pt"), weights_only=False)  # saved_model's one format
+    assert set(final) == {"settings", "state_dict", "vocab", "actor", "critic", "history", "timing"}
+    assert set(final["settings"]) == set(S.ONLINE_KEYS) and final["history"] == evals
+    assert tvd_keys <= set(json.load(open(os.path.join(run_dir, "report.json"))))
     again = run_main(*TINY, *TINY_TELEPORT, "--run-dir", run_dir, cwd=tmp_path)
     assert again.returncode == 0 and "reusing the trained run" in again.stdout, again.stderr
     babyai = run_main(*TINY, "--run-dir", str(tmp_path / "bb"), cwd=tmp_path)
@@ -1116,54 +1028,6 @@ def test_teleport_smoke_run_trains_online_evaluates_and_refuses_other_checkpoint
                  ["--world-model", os.path.join(run_dir, "somniloquy.pt"), "--goal", "go to the blue ball"]):
         refused = run_main(*TINY, *args, cwd=tmp_path)
         assert refused.returncode == 2 and "--env" in refused.stderr and "Traceback" not in refused.stderr
-
-
-def test_the_fixed_replay_test_grows_the_replay_as_the_online_run_grew_it(tmp_path, monkeypatch):
-    """benchmark/teleport_replay.py retrains on a finished run's replay.npz: its update u must see exactly the
-    episodes the online run's update u saw, at the same env step (the relaxation's clock), and draw its very batch
-    (the replay generator in the same state)."""
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "benchmark"))
-    import teleport_replay
-    seen, update = [], S.Run.update
-
-    def recording(run):
-        seen.append((run.step, int(run.replay.flat["is_first"].sum()), str(run.rng.bit_generator.state)))
-        return update(run)
-
-    monkeypatch.setattr(S.Run, "update", recording)
-    torch.manual_seed(0)
-    cfg = tiny_config(*TINY_TELEPORT)
-    S.train(cfg, S.ENVS["teleport"], str(tmp_path))
-    replay = np.load(tmp_path / "replay.npz")
-    due, arrivals = teleport_replay.arrival_schedule(replay["is_first"], cfg)
-    assert len(seen) == 50 and len({n for _, n, _ in seen}) > 2  # episodes did arrive during training
-    assert list(zip(due.tolist(), arrivals.tolist())) == [(step, n) for step, n, _ in seen]
-    drawn, train_step = [], S.train_step
-
-    def replaying(wm, opt, replay, narrate, cfg, rng, relax):
-        drawn.append(str(rng.bit_generator.state))
-        return train_step(wm, opt, replay, narrate, cfg, rng, relax)
-
-    monkeypatch.setattr(S, "train_step", replaying)
-    teleport_replay.retrain(dict(replay), cfg, str(tmp_path / "retrained.pt"))
-    assert drawn == [state for _, _, state in seen]
-    # an episode that ends at an update's own step went in before that update (act, then update)
-    ends_at_first_update = np.zeros(201 + 9 + 13, bool)  # the prefill's 200 steps, then 8 steps, then 12
-    ends_at_first_update[[0, 201, 210]] = True
-    assert teleport_replay.arrival_schedule(ends_at_first_update, cfg)[1][:2].tolist() == [2, 2]
-
-
-def test_the_diagnosis_views_the_teleporters_grid_even_in_an_env_never_reset():
-    """teleport_diagnosis.pose_views draws the landing views from the env's grid, which MiniGrid builds at the first
-    reset: before it, every view was of an empty room (the fixed-replay test scored its models that way once)."""
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "benchmark"))
-    import teleport_diagnosis
-    fresh, used, poses = envs.make_env("teleport"), envs.make_env("teleport"), torch.tensor([0, 3])
-    used.reset(seed=3)
-    for name in envs.TELEPORTERS:
-        for a, b in zip(teleport_diagnosis.pose_views(fresh, poses, name), teleport_diagnosis.pose_views(used, poses,
-                                                                                                          name)):
-            assert all(torch.equal(a[k], b[k]) for k in a), name
 
 
 def test_teleporter_terminates_only_at_the_goal_and_the_replay_says_so():
@@ -1182,8 +1046,8 @@ def test_teleporter_terminates_only_at_the_goal_and_the_replay_says_so():
 
 def test_perfect_readings_have_a_small_tvd_that_shrinks_with_more_plans():
     rng = np.random.default_rng(0)
-    few = [S.tvd_of_readings(S.perfect_readings([[("blue", "x")]] * 30, rng))["blue"] for _ in range(200)]
-    many = S.tvd_of_readings(S.perfect_readings([[("blue", "x")]] * 3000, rng))["blue"]
+    few = [pooled_tvd(S.perfect_readings([[("blue", "x")]] * 30, rng))["blue"] for _ in range(200)]
+    many = pooled_tvd(S.perfect_readings([[("blue", "x")]] * 3000, rng))["blue"]
     assert 0.05 < np.mean(few) < 0.15 and many < 0.03  # 30 plans leave a floor of about 0.1 for 1/3-1/3-1/3
     assert S.perfect_readings([None, [("green", "x")]], rng)[0][0][0] == "green"  # unreadable ones dropped
 
@@ -1267,10 +1131,15 @@ def test_latent_samples_are_one_hot_with_straight_through_gradients_and_the_same
 
 def test_one_percent_unimix_in_prior_posterior_and_actor():
     rssm = S.RSSM(6, 3, deter=8, stoch=4, classes=5, hidden=8)  # unimix 0.01 by default
-    logits = rssm.logits(torch.tensor([[50.0, 0, 0, 0, 0] * 4]))  # a near one-hot raw distribution
-    assert torch.allclose(logits.exp().min(), torch.tensor(0.01 / 5), rtol=1e-4)
+    logits = rssm.log_probs(torch.tensor([[50.0, 0, 0, 0, 0] * 4]))  # a near one-hot raw distribution
+    assert logits.shape == (1, 4, 5) and torch.allclose(logits.exp().min(), torch.tensor(0.01 / 5), rtol=1e-4)
     assert torch.allclose(logits.exp().sum(-1), torch.ones(1, 4))
-    for probs in (rssm.prior(torch.randn(9, 8))[1].exp(),
+    mixture = S.MixturePriorRSSM(6, 3, deter=8, stoch=4, classes=5, hidden=8, components=2)
+    with torch.no_grad():
+        mixture.prior_net[-1].weight.mul_(100), mixture.prior_net[-1].bias[:2].copy_(torch.tensor([60.0, 0.0]))
+    weights, groups = mixture.prior(torch.randn(9, 8))  # (9, 2), (9, 2, 4, 5): the weights are mixed as a group is
+    assert (weights.exp() >= 0.01 / 2 - 1e-6).all() and torch.allclose(weights.exp().sum(-1), torch.ones(9))
+    for probs in (rssm.prior(torch.randn(9, 8)).exp(), groups.exp(),
                   rssm.observe_step(torch.zeros(9, 8), torch.zeros(9, 20), torch.zeros(9, 3), torch.randn(9, 6),
                                     torch.zeros(9, dtype=torch.bool))[2].exp()):
         assert (probs >= 0.01 / 5 - 1e-6).all()
@@ -1290,6 +1159,23 @@ def test_one_percent_unimix_in_prior_posterior_and_actor():
 def metric_rows(path, drop=("time_s",)):
     """The metric lines of a run, without the wall-clock fields that differ between any two runs."""
     return [{k: v for k, v in json.loads(line).items() if k not in drop} for line in open(path)]
+
+
+def act(run):
+    """One env step of train()'s online loop (Algorithm 1 lines 3-7), as train() takes it."""
+    with torch.no_grad():
+        action = int(run.ac.actor.sample(run.belief.feat))
+    reward, done, _ = S.env_step(run.env, run.belief, action, run.episode)
+    run.step, run.episode_return = run.step + 1, run.episode_return + reward
+    if done:
+        run.end_episode()
+
+
+def update(run):
+    """One update of train()'s online loop: world model + translator (lines 9-20), then the actor-critic."""
+    run.updates += 1
+    _, feat, is_terminal = S.train_step(run.wm, run.opt, run.replay, run.spec.narrate, run.cfg, run.rng)
+    S.actor_critic_from_replay(run.wm, run.ac, feat, is_terminal, run.cfg.horizon)
 
 
 def test_two_tiny_runs_with_one_seed_write_identical_metrics(tmp_path, teleport_run):
@@ -1315,19 +1201,44 @@ def test_evaluation_settings_leave_the_training_run_untouched(tmp_path, teleport
     assert a == b and len(a) == 5
 
 
+def test_an_env_step_records_the_transition_and_filters_the_new_observation():
+    env, seen = envs.make_env("teleport"), []
+    belief = types.SimpleNamespace(step=lambda obs, action: seen.append((obs, action)))  # records what it filters
+    obs, info = env.reset(seed=0)
+    episode = S.start_episode(obs, info, rewarded=True)
+    reward, done, info = S.env_step(env, belief, 2, episode)
+    assert not done and len(seen) == 1 and seen[0][1] == 2 and np.array_equal(seen[0][0]["image"], episode["image"][-1])
+    assert (episode["action"], episode["is_first"], episode["reward"]) == ([0, 2], [True, False], [0.0, reward])
+    assert np.array_equal(episode["narrator_state"][-1], info["narrator_state"])
+    S.env_step(env, belief, 0)  # no episode: filtered, not recorded
+    assert len(seen) == 2 and len(episode["action"]) == 2
+    u = env.env.unwrapped
+    u.agent_pos, u.agent_dir = (7, 1), 0  # beside the goal, facing it
+    reward, done, _ = S.env_step(env, belief, 2, episode)
+    assert done and reward > 0.5 and episode["is_terminal"] == [False, False, True]
+    env.reset(seed=0)
+    steps = 1 + next(t for t in range(999) if S.env_step(env, belief, 0)[1])  # turning in place: the time limit
+    assert steps == env.max_steps
+
+
 def test_evaluation_plays_its_own_env_and_leaves_the_training_episode_alone(tmp_path):
     torch.manual_seed(0)
     cfg = tiny_config(*TINY_TELEPORT)
     run = S.Run(cfg, S.ENVS["teleport"], str(tmp_path))
     assert run.eval_env is not run.env
     for _ in range(5):
-        run.act()
+        act(run)
     u = run.env.env.unwrapped
     before = (tuple(u.agent_pos), u.agent_dir, u.step_count, len(run.episode["is_first"]), len(run.replay))
     run.evaluate()
     assert (tuple(u.agent_pos), u.agent_dir, u.step_count, len(run.episode["is_first"]), len(run.replay)) == before
+    prefilled = int(run.replay.flat["is_first"].sum())
     for _ in range(300):  # every stored transition is one the environment can make: a turn, a move, a teleport
-        run.act()
+        act(run)
+    assert len(run.returns) >= 2 and int(run.replay.flat["is_first"].sum()) == prefilled + len(run.returns)
+    last = np.flatnonzero(run.replay.flat["is_first"])[-1]  # the last episode that ended, its return recorded
+    assert run.returns[-1] == pytest.approx(float(run.replay.flat["reward"][last:].sum()))
+    assert run.episode["is_first"] == [True] + [False] * (len(run.episode["is_first"]) - 1)  # a new one going on
     for ep in [run.replay.flat, S.finish_episode(run.episode)]:
         states, first = ep["narrator_state"], ep["is_first"]
         for prev, cur, new in zip(states[:-1], states[1:], first[1:]):
@@ -1374,15 +1285,28 @@ def test_one_horizon_flag_with_a_default_per_environment():
     assert S.parse_config(["--env", "teleport", "--horizon", "7"]).horizon == 7
 
 
-def test_an_autoregressive_prior_takes_the_place_of_the_teleporters_mixture():
-    mixture = S.parse_config(["--env", "teleport"])
-    assert (mixture.prior_components, mixture.relaxed_wta_steps, mixture.nonsaturating_prior) == (4, 20_000, True)
-    ar = S.parse_config(["--env", "teleport", "--prior-autoregressive", "64"])
-    assert (ar.prior_components, ar.prior_autoregressive, ar.horizon) == (1, 64, 15)  # the other defaults stay
-    for other in (ar, S.parse_config(["--env", "teleport", "--prior-components", "1"])):  # the mixture's training goes
-        assert (other.relaxed_wta, other.relaxed_wta_steps, other.nonsaturating_prior) == (0.0, 0, False)
-    before = S.parse_config(["--env", "teleport", "--relaxed-wta", "0", "--no-nonsaturating-prior"])
-    assert (before.relaxed_wta, before.nonsaturating_prior) == (0.0, False)  # the mixture as trained before
+REMOVED_FLAGS = ("--prior-autoregressive", "--free-bits-on", "--free-bits-dyn", "--relaxed-wta", "--relaxed-wta-steps",
+                 "--nonsaturating-prior", "--keep-replay")
+
+
+def test_the_help_lists_none_of_the_removed_research_options():
+    result = run_main("--help", cwd=os.getcwd())
+    assert result.returncode == 0 and "--prior-components" in result.stdout and "--free-bits" in result.stdout
+    listed = set(re.findall(r"--[a-z][a-z0-9-]*", result.stdout))
+    assert listed.isdisjoint(REMOVED_FLAGS + tuple("--no-" + f[2:] for f in REMOVED_FLAGS)), listed
+    for flag in REMOVED_FLAGS:  # and none is accepted any more
+        with pytest.raises(SystemExit):
+            with contextlib.redirect_stderr(io.StringIO()):
+                S.parse_config(["--env", "teleport", flag, "1"])
+
+
+def test_the_teleporter_defaults_to_dreamerv3s_prior_and_the_mixture_is_asked_for():
+    assert S.parse_config(["--env", "teleport"]).prior_components == 1
+    wm, _ = tiny_world_model("teleport")
+    assert type(wm.rssm) is S.RSSM
+    wm, cfg = tiny_world_model("teleport", "--prior-components", "4")
+    assert cfg.prior_components == 4 and type(wm.rssm) is S.MixturePriorRSSM and wm.rssm.C == 4
+    assert wm.rssm.prior_net[-1].out_features == 4 + 4 * cfg.stoch * cfg.classes  # C weights, then C sets of groups
 
 
 def test_imagination_with_given_actions_follows_them_in_order():
@@ -1404,11 +1328,11 @@ def test_a_checkpoint_restores_every_piece_of_an_online_run(tmp_path):
     run = S.Run(cfg, spec, str(tmp_path))
     for _ in range(3):
         for _ in range(cfg.train_every):
-            run.act()
-        run.updates += 1
-        run.update()
+            act(run)
+        update(run)
     run.checkpoint()
     state = S.read_checkpoint(str(tmp_path / "resume.pt"), "cpu")
+    assert "state_dict" in state and set(state["settings"]) == set(S.ONLINE_KEYS)  # saved_model's format
     (tmp_path / "again").mkdir()
     again = S.Run(cfg, spec, str(tmp_path / "again"), state)
     for a, b in ((run.wm, again.wm), (run.ac, again.ac)):  # the slow critic is part of the actor-critic
@@ -1649,7 +1573,7 @@ def test_crafter_smoke_run_trains_online_scores_plans_and_refuses(tmp_path):
     assert "said before acting" in first.stdout
     for name in ("somniloquy.pt", "metrics.jsonl", "plan_bleu.png", "plans.png", "report.json"):
         assert os.path.exists(os.path.join(run_dir, name)), name
-    assert not os.path.exists(os.path.join(run_dir, "replay.npz"))  # image replays are not kept unless asked
+    assert not os.path.exists(os.path.join(run_dir, "replay.npz"))  # an online run keeps its replay in resume.pt only
     evals = [r for r in map(json.loads, open(os.path.join(run_dir, "metrics.jsonl"))) if "plan_bleu4" in r]
     assert [r["env_steps"] for r in evals] == [400] and 0 <= evals[0]["constant_bleu4"] <= 1
     again = run_main(*TINY, *TINY_CRAFTER, "--run-dir", run_dir, cwd=tmp_path)
@@ -2007,13 +1931,23 @@ def test_thor_on_the_real_simulator():
     env.close()
 
 
-def test_a_checkpoint_saved_before_a_setting_existed_counts_as_trained_with_its_default():
+def test_a_checkpoint_saved_before_a_setting_existed_counts_as_trained_with_its_default(tmp_path):
     cfg = tiny_config()
-    saved = {k: getattr(cfg, k) for k in S.WORLD_MODEL_KEYS if k not in ("prior_components", "free_bits_dyn")}
+    saved = {k: getattr(cfg, k) for k in S.WORLD_MODEL_KEYS if k != "prior_components"}
     assert S.settings_diff(saved, cfg, S.WORLD_MODEL_KEYS) == []
     asked = S.parse_config(TINY + ["--prior-components", "3"])
     assert S.settings_diff(saved, asked, S.WORLD_MODEL_KEYS) == ["--prior-components 1 (asked 3)"]
-    teleport = S.parse_config(["--env", "teleport"])  # its default changed after the setting came: older runs had 1
+    teleport = S.parse_config(["--env", "teleport"])
     saved = {k: getattr(teleport, k) for k in S.ONLINE_KEYS if k != "prior_components"}
-    assert teleport.prior_components == 4
-    assert S.settings_diff(saved, teleport, S.ONLINE_KEYS) == ["--prior-components 1 (asked 4)"]
+    assert S.settings_diff(saved, teleport, S.ONLINE_KEYS) == []
+    mixture = S.parse_config(["--env", "teleport", "--prior-components", "4"])
+    assert S.settings_diff(saved, mixture, S.ONLINE_KEYS) == ["--prior-components 1 (asked 4)"]
+    # a model saved with settings since removed (a teleporter mixture trained with the research options) still loads
+    wm, cfg = tiny_world_model("teleport", "--prior-components", "4")
+    old = S.saved_model(cfg, S.WORLD_MODEL_KEYS, wm)
+    old["settings"].update(relaxed_wta=0.05, relaxed_wta_steps=20_000, nonsaturating_prior=True, free_bits_dyn=None,
+                           free_bits_on="mixture", prior_autoregressive=0, keep_replay=True)
+    torch.save(old, tmp_path / "old.pt")
+    loaded, _, adopted = S.load_world_model(str(tmp_path / "old.pt"), cfg, S.ENVS["teleport"])
+    assert adopted == cfg and type(loaded.rssm) is S.MixturePriorRSSM
+    assert all(torch.equal(a, b) for a, b in zip(wm.state_dict().values(), loaded.state_dict().values()))

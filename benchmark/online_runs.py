@@ -24,15 +24,18 @@ def launch(setting, run_dir, args, threads=None):
 
 
 def finish(job):
-    """Wait for a run; its evaluation rows, report.json, wall time and training time (from its checkpoint)."""
-    job["proc"].wait()
+    """Wait for a run; its evaluation rows, report.json, wall time, peak memory (of its own process, MB) and training
+    time (from its checkpoint)."""
+    _, status, usage = os.wait4(job["proc"].pid, 0)  # the rusage of this one child, where RUSAGE_CHILDREN has the max
+    job["proc"].returncode, wall_s = os.waitstatus_to_exitcode(status), time.perf_counter() - job["start"]
     job["log"].close()
     if job["proc"].returncode != 0:
         raise SystemExit(f"{job['run_dir']} failed; see {job['run_dir']}/stdout.log")
     rows = [json.loads(line) for line in open(os.path.join(job["run_dir"], "metrics.jsonl"))]
     ckpt = torch.load(os.path.join(job["run_dir"], "somniloquy.pt"), map_location="cpu", weights_only=False)
     return {"evals": [r for r in rows if "return" in r], "report": json.load(open(os.path.join(job["run_dir"],
-            "report.json"))), "wall_s": round(time.perf_counter() - job["start"], 1), "timing": ckpt["timing"]}
+            "report.json"))), "wall_s": round(wall_s, 1), "peak_mb": round(usage.ru_maxrss / 1024),
+            "timing": ckpt["timing"]}
 
 
 def run_all(queue, jobs, on_result):

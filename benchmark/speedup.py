@@ -5,7 +5,7 @@ The earlier commit is checked out in a temporary git worktree; each side runs in
 ``--repeats`` updates after ``--warmup`` untimed ones. The sides alternate for ``--rounds`` rounds, so a drift of
 the machine's speed reaches both. Measured:
   teleport   one online update: world model + translator, then the actor-critic from every replayed state
-             (``Run.update``, the teleporter's default settings)
+             (``train_step`` then ``actor_critic_from_replay``, as train() runs them; the teleporter's defaults)
   babyai     one world-model + translator update (``train_step``, BabyAI's default settings)
 
 Writes benchmark/results/speedup.{json,md}. Run from the repository root, alone on the machine:
@@ -34,8 +34,10 @@ sys.path.insert(0, {code!r})
 import somniloquy as S
 cfg = S.parse_config(["--env", {env!r}, "--explore-steps", "5000"])
 run = S.Run(cfg, S.ENVS[{env!r}], tempfile.mkdtemp())
-update = run.update if run.ac is not None else (
-    lambda: S.train_step(run.wm, run.opt, run.replay, run.spec.narrate, cfg, run.rng))
+def update():  # an update of train(): world model + translator, online then the actor-critic
+    _, feat, is_terminal = S.train_step(run.wm, run.opt, run.replay, run.spec.narrate, cfg, run.rng)
+    if run.ac is not None:
+        S.actor_critic_from_replay(run.wm, run.ac, feat, is_terminal, cfg.horizon)
 times = []
 for i in range({warmup} + {repeats}):
     t = time.perf_counter()

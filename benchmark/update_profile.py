@@ -3,7 +3,8 @@ policy update inside a frozen BabyAI world model.
 
 For each environment's default configuration, after a prefill of uniform-random steps (BabyAI: 5,000 steps of
 exploration), ``--repeats`` updates (after ``--warmup``) are split into phases with wall-clock timers, the same steps
-as ``Run.update`` (BabyAI's world model has no actor-critic: its update ends with the optimiser):
+as an update of train(), ``train_step`` then ``actor_critic_from_replay`` (BabyAI's world model has no actor-critic:
+its update ends with the optimiser):
   data        replay sample, translation windows, their narrations, tensors (train_step before the loss)
   forward     world_model_loss, split further into encoder, RSSM posterior scan, decoder likelihood,
               reward / continue heads, translator (the rest: KL, gathering windows, glue)
@@ -66,7 +67,7 @@ def timed_parts(wm, clock):
 
 
 def one_update(run, clock):
-    """Run.update's steps (train_step, then actor_critic_from_replay), each phase timed into ``clock``."""
+    """An update of train() (train_step, then actor_critic_from_replay), each phase timed into ``clock``."""
     cfg, wm, rng = run.cfg, run.wm, run.rng
     t = time.perf_counter()
     chunk = run.replay.sample(cfg.batch, cfg.seq_len, rng)
@@ -74,7 +75,7 @@ def one_update(run, clock):
     if len(windows) > cfg.trans_windows:
         windows = windows[rng.choice(len(windows), cfg.trans_windows, replace=False)]
     tokens = torch.as_tensor(S.narrate_windows(run.spec.narrate, wm.vocab, chunk["narrator_state"], windows,
-                                               cfg.max_tokens))
+                                               cfg.max_tokens), device=cfg.device)
     batch = S.to_torch(chunk, wm.encoder.keys, cfg.device)
     clock["data"] += time.perf_counter() - t
     t, clock["in loss"] = time.perf_counter(), True
