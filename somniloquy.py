@@ -1535,7 +1535,7 @@ class Run:
         os.makedirs(run_dir, exist_ok=True)  # only once the envs exist: a simulator that cannot start leaves nothing
         self.wm = make_world_model(spec, self.env, cfg)
         self.ac = ActorCritic(self.wm.feat_size, self.wm.actions, cfg).to(cfg.device) if spec.online else None
-        self.opt = torch.optim.Adam(self.wm.parameters(), lr=cfg.wm_lr, eps=1e-8, fused=True)  # one kernel, 5x faster
+        self.opt = torch.optim.Adam(self.wm.parameters(), lr=cfg.wm_lr, eps=1e-8, fused=True)  # fused: one kernel
         self.rng, self.replay = np.random.default_rng(cfg.seed), Replay()
         self.log = MetricLog(os.path.join(run_dir, run_files(spec)["metrics"]))
         self.total = cfg.env_steps // cfg.train_every - cfg.prefill // cfg.train_every if spec.online else cfg.updates
@@ -1902,7 +1902,7 @@ def saved_model(cfg: Config, keys, wm=None, actor_critic=None, **extra):
 
 def as_tensors(arrays):
     """numpy arrays as tensors sharing their memory: torch.save writes a tensor's bytes straight into the file, while a
-    pickled array is first copied in memory, several times over (+1.5 GB for a 30,000-step Crafter replay)."""
+    pickled array is first copied in memory, several times over (gigabytes for a Crafter replay)."""
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
 
 def save_final(ckpt, path):
@@ -1953,8 +1953,8 @@ def find_run(cfg: Config, run_dir, final_name, keys):
     if os.path.exists(resume):
         try:
             state = read_checkpoint(resume, cfg.device)
-            diff = settings_diff(state["settings"], cfg, keys) if "state_dict" in state else [
-                "it was written by an older version of somniloquy.py"]
+            diff = settings_diff(state["settings"], cfg, keys) or (
+                [] if "state_dict" in state else ["it was written by an older version of somniloquy.py"])
         except CheckpointMismatch as e:
             state, diff = None, [str(e)]
         if not diff:

@@ -1360,6 +1360,16 @@ def test_retrain_gives_up_an_interrupted_run_with_other_settings(tmp_path):
     assert not (run_dir / "resume.pt").exists() and (run_dir / "world_model.pt").exists()
 
 
+def test_a_resume_state_of_the_previous_format_is_refused_in_one_line(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    cfg = tiny_config("--run-dir", str(run_dir))
+    settings = {k: getattr(cfg, k) for k in S.WORLD_MODEL_KEYS}  # the same settings: only the format differs
+    torch.save({"settings": settings, "wm": {}}, run_dir / "resume.pt")  # the model under "wm", as before
+    refused = run_main(*TINY, "--run-dir", str(run_dir), cwd=tmp_path)
+    assert refused.returncode == 2 and "older version" in refused.stderr and "Traceback" not in refused.stderr
+
+
 # --- Crafter -----------------------------------------------------------------------------------------------
 
 def crafter_rollout(env, actions):
