@@ -499,7 +499,7 @@ class RSSM(nn.Module):
 
 def kl_categorical(p, q):
     """KL(p || q) of S independent categoricals given as log-probabilities, summed over groups: (..., S, K) -> (...)."""
-    return (p.softmax(-1) * (p - q)).sum((-2, -1))
+    return (p.softmax(-1) * (p - q)).sum((-2, -1))  # softmax of log-probabilities is their exp, renormalised
 
 class TwoHotHead(nn.Module):
     """Reward or critic head: 255-bin two-hot in symlog space, output zero-initialised (predicts 0 at first)."""
