@@ -14,6 +14,7 @@ import crafter
 import gymnasium as gym
 import numpy as np
 from minigrid.core.constants import COLOR_TO_IDX, IDX_TO_COLOR, IDX_TO_OBJECT, OBJECT_TO_IDX
+from minigrid.envs.babyai.core.verifier import BeforeInstr, GoToInstr, ObjDesc
 from minigrid.envs.babyai.goto import GoToLocal
 from PIL import Image
 
@@ -78,9 +79,35 @@ class BabyAIGoToLocal(gym.Env):
         return [(c.color, c.type) for c in grid.grid if c is not None and c.type in GOAL_TYPES]
 
 
-def babyai_goal_reached(state: np.ndarray, color: str, obj_type: str) -> np.ndarray:
-    """The paper's success test on narrator states (..., 5): facing, hence adjacent to, the named object."""
-    return (state[..., 3] == OBJECT_TO_IDX[obj_type]) & (state[..., 4] == COLOR_TO_IDX[color])
+def babyai_goal_reached(states: np.ndarray, goal, is_first=None) -> np.ndarray:
+    """The goal test on consecutive narrator states (T, 5) -> (T,) bool: at step t the agent faces the goal's last
+    object, having faced the earlier ones, in that order, before t. One clause: the paper's test, facing (hence
+    adjacent to) the object. goal: the (colour, type) of each clause (narrators.parse_babyai_goal); is_first (T,)
+    marks where episodes start in a flat replay (a sequence starts anew there)."""
+    states = np.asarray(states)
+    if is_first is not None and is_first[1:].any():
+        starts = np.flatnonzero(is_first[1:]) + 1
+        return np.concatenate([babyai_goal_reached(part, goal) for part in np.split(states, starts)])
+    facing = [(states[:, 3] == OBJECT_TO_IDX[t]) & (states[:, 4] == COLOR_TO_IDX[c]) for c, t in goal]  # (T,) each
+    before = np.ones(len(states), bool)  # (T,) the clauses so far were done before step t
+    for face in facing[:-1]:
+        done = np.maximum.accumulate(face & before)  # (T,) this clause done by step t
+        before = np.concatenate([[False], done[:-1]])
+    return facing[-1] & before
+
+
+def babyai_verifier(env: "BabyAIGoToLocal", goal):
+    """minigrid's own check of a goal in the episode ``env`` plays: GoToInstr for one clause; for a sequence
+    BeforeInstr, nested as (a then b) then c for three. Its verify(action), after each step, returns "success" once
+    the goal is done. (minigrid's SeqInstr asserts that its parts are single clauses; its verify, which only calls
+    theirs, works as well on a nested one, so the inner sequence is set after construction.)"""
+    clauses = [GoToInstr(ObjDesc(obj_type, color)) for color, obj_type in goal]
+    check = clauses[0]
+    for clause in clauses[1:]:
+        sequence = BeforeInstr(clauses[0], clause)
+        sequence.instr_a, check = check, sequence
+    check.reset_verifier(env.env.unwrapped)
+    return check
 
 
 def front_object(state_row) -> tuple[str, str] | None:
@@ -253,6 +280,9 @@ class Crafter(gym.Env):
 
     - Every reset restores the world of ``world_seed`` as generated (``reset(seed=...)`` never changes it, as
       BabyAI's layout seed): world generation (~0.8 s) runs once, later resets copy a snapshot of it.
+    - What moves in it does not repeat: each reset reseeds the world's generator (creatures' moves, spawns,
+      a sapling's chance, night noise) from the env's own, which ``reset(seed=...)`` seeds, as the paper fixes
+      the map and not the creatures. Without it every episode's cows would walk the same way.
     - Crafter's reward: +1 the first time an achievement is unlocked in an episode, health change / 10.
       Terminated on death, truncated at 1,000 steps (the paper's authors' limit). 17 actions.
     - Observation: the 64x64 RGB frame, rendered once per step (night noise draws from the world's
@@ -264,6 +294,7 @@ class Crafter(gym.Env):
 
     def __init__(self, world_seed: int = 0):
         self.world_seed, self._snapshot, self._env = world_seed, None, None
+        self.np_random = np.random.default_rng(world_seed)  # until a reset seeds it: a run repeats unseeded too
         self.action_space = gym.spaces.Discrete(len(crafter.constants.actions))
         self.observation_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
 
@@ -283,6 +314,7 @@ class Crafter(gym.Env):
             self._snapshot = (env, env.reset())  # the generated world and its first frame
         env, frame = self._snapshot
         self._env = copy.deepcopy(env, {id(env._textures): env._textures})  # textures are shared, never copied
+        self._env._world.random.seed(int(self.np_random.integers(2 ** 31)))
         self._frame = frame.copy()
         return {"image": self._frame}, {"narrator_state": self._narrator_state()}
 

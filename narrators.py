@@ -5,6 +5,7 @@ model never sees its input. Sentences are lowercase words from a fixed vocabular
 tokenizer is exact.
 """
 
+import math
 import re
 
 import numpy as np
@@ -82,13 +83,23 @@ def babyai_goals(objects) -> list[str]:
     return sorted({f"go to the {color} {obj_type}" for color, obj_type in objects})
 
 
-def parse_babyai_goal(goal: str) -> tuple[str, str]:
-    """'go to the blue ball' -> ('blue', 'ball'); ValueError for anything the narrator can never say."""
-    words = goal.lower().split()
-    if len(words) != 5 or words[:3] != ["go", "to", "the"] or words[3] not in BABYAI_COLORS \
-            or words[4] not in GOAL_TYPES:
-        raise ValueError(f"goal {goal!r} is not of the form 'go to the <colour> <key|ball|box>'")
-    return words[3], words[4]
+def goal_clauses(goal: str) -> list[str]:
+    """'Go to the red key, then go to the blue ball' -> ['go to the red key', 'go to the blue ball'] (normalised,
+    split at each "then"; a clause left empty stays, to be refused)."""
+    return [clause.strip() for clause in re.split(r"\bthen\b", normalise(goal))]
+
+
+def parse_babyai_goal(goal: str) -> tuple[tuple[str, str], ...]:
+    """'go to the red key, then go to the blue ball' -> (('red', 'key'), ('blue', 'ball')): the object of each clause,
+    in order (one for a single goal); ValueError for a goal the narrator can never say."""
+    objects = []
+    for clause in goal_clauses(goal):
+        words = clause.split()
+        if len(words) != 5 or words[:3] != ["go", "to", "the"] or words[3] not in BABYAI_COLORS \
+                or words[4] not in GOAL_TYPES:
+            raise ValueError(f"goal clause {clause!r} is not of the form 'go to the <colour> <key|ball|box>'")
+        objects.append((words[3], words[4]))
+    return tuple(objects)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -138,29 +149,38 @@ def read_teleports(sentence: str):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Crafter: where the agent walks (net compass direction), then everything it does, in time order with
-# counts (an item collected and then used is still said), the creatures it comes next to, health lost (and
-# to what, where the state shows it) or regained, and death. No list of the materials in view and no fixed
-# block of vitals: a sentence says only what changes, so one constant sentence scores low BLEU against
-# narrations of play (benchmark/results/README.md measures it) and a good score means something.
+# Crafter: what the agent will do, in words it could predict from what it sees. A sentence is
+#     movement [" and " event (" then " event)*] [" and die"]
+#     movement: "i will keep sleeping" | "i will stay in place" | "i will turn " FACING | "i will walk " COMPASS
+#     event:    what it did (CRAFTER_DOINGS) | "come next to a zombie" | "come next to a skeleton" | "fall asleep"
+#               | "wake up" | a health loss (HARMS: to what, where the state shows it) | "regain health",
+#               with "twice", "three times" or "many times" after an event repeated in a row.
+# - The walk is the compass sector (45 degrees) of the net displacement, so one sideways step in a walk east
+#   leaves it "walk east"; "stay in place" is exactly no displacement, and a turn on the spot (a move into a
+#   tree turns the agent without moving it) is said as the way it then faces.
+# - Words decided by chance the agent cannot see are left out: a cow coming next to it (cows wander at
+#   random) and collecting a sapling (found with probability 0.1 per try). Zombies are said: they come for
+#   the agent. benchmark/crafter_ceiling.py measures what each clause costs the best possible translator.
+# - Only what changes is said, no list of the materials in view and no block of vitals, so that one constant
+#   sentence scores low BLEU against narrations of play and a good score means something.
 # ---------------------------------------------------------------------------------------------------------
 
 CRAFTER_DOINGS = {  # achievement counter -> what the agent did (waking up is read from the sleeping flag)
-    "collect_wood": "collect wood", "collect_sapling": "collect a sapling", "collect_stone": "collect stone",
+    "collect_wood": "collect wood", "collect_stone": "collect stone",
     "collect_coal": "collect coal", "collect_iron": "collect iron", "collect_diamond": "collect a diamond",
     "collect_drink": "drink water", "place_table": "place a table", "place_stone": "place stone",
     "place_furnace": "place a furnace", "place_plant": "plant a sapling", "eat_cow": "eat a cow",
     "eat_plant": "eat a plant", "defeat_zombie": "defeat a zombie", "defeat_skeleton": "defeat a skeleton",
     **{f"make_{m}_{tool}": f"make a {m} {tool}" for m in ("wood", "stone", "iron") for tool in ("pickaxe", "sword")}}
-CREATURES = ("cow", "zombie", "skeleton")
+CREATURES = ("zombie", "skeleton")  # said when they come next to the agent
 HARMS = ("lose health to a zombie", "lose health to an arrow", "lose health to lava", "lose health from hunger",
          "lose health from thirst", "lose health from tiredness", "lose health")
 TIMES = {2: "twice", 3: "three times"}  # more than three: "many times"
-COMPASS = {(0, -1): "north", (0, 1): "south", (1, 0): "east", (-1, 0): "west", (1, -1): "north east",
-           (-1, -1): "north west", (1, 1): "south east", (-1, 1): "south west"}
-CRAFTER_VOCAB = Vocab(" ".join(["i will walk stay in place keep sleeping and then die fall asleep wake up",
+COMPASS = ("east", "south east", "south", "south west", "west", "north west", "north", "north east")  # y grows south
+FACING = {(0, -1): "north", (0, 1): "south", (1, 0): "east", (-1, 0): "west"}
+CRAFTER_VOCAB = Vocab(" ".join(["i will walk stay in place keep sleeping turn and then die fall asleep wake up",
                                 "regain health come next to a many times", *CRAFTER_DOINGS.values(), *CREATURES,
-                                *HARMS, *TIMES.values(), *COMPASS.values()]).split())
+                                *HARMS, *TIMES.values(), *COMPASS]).split())
 
 
 def in_order(events) -> str:
@@ -205,13 +225,15 @@ def narrate_crafter(states: np.ndarray) -> str:
     achieved = np.diff(states[:, CRAFTER_STATE["achievements"]], axis=0)  # (L-1, 22) new per step
     asleep = states[:, CRAFTER_STATE["sleeping"]].astype(bool)  # (L,)
     pos = states[:, CRAFTER_STATE["position"]]  # (L, 2)
+    facing = states[:, CRAFTER_STATE["facing"]]  # (L, 2)
     dx, dy = pos[-1] - pos[0]
     if asleep.all():
         sentence = "i will keep sleeping"
     elif dx == 0 and dy == 0:
-        sentence = "i will stay in place"
+        turned = tuple(facing[-1]) != tuple(facing[0])
+        sentence = f"i will turn {FACING[tuple(facing[-1])]}" if turned else "i will stay in place"
     else:
-        sentence = f"i will walk {COMPASS[int(np.sign(dx)), int(np.sign(dy))]}"
+        sentence = f"i will walk {COMPASS[round(math.atan2(dy, dx) / (math.pi / 4)) % 8]}"
     near = {c: _next_to(view, c) for c in CREATURES}  # (L,) each
     events = [f"come next to a {c}" for c in CREATURES if near[c][0]]
     for t in range(1, len(states)):  # what happened on arriving in state t

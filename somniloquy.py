@@ -41,7 +41,6 @@ method, 10-11 run it):
 """
 
 import argparse
-import collections
 import dataclasses
 import functools
 import json
@@ -452,6 +451,10 @@ class RSSM(nn.Module):
     def sample_prior(self, h, generator=None):
         return self.sample(self.prior(h), generator)  # z' ~ p(z' | h): (..., D) -> (..., S*K)
 
+    def prior_mode(self, h):
+        """The most probable z' of each group, one-hot: (..., D) -> (..., S*K)."""
+        return F.one_hot(self.prior(h).argmax(-1), self.K).float().flatten(-2)  # (..., S*K)
+
     def kl_losses(self, post, h, free_bits):
         """DreamerV3's KL balancing: L_dyn trains the prior towards the posterior, L_rep the posterior towards the
         prior; each is clipped below at ``free_bits`` nats per step, so a KL already that small gives no gradient.
@@ -482,18 +485,19 @@ class RSSM(nn.Module):
         return torch.stack(hs, 1), torch.stack(zs, 1), torch.stack(posts, 1)
 
     @torch.no_grad()
-    def imagine(self, h, z, horizon, policy, generator=None):
+    def imagine(self, h, z, horizon, policy, generator=None, mode=False):
         """Dreaming: ``horizon`` steps in the prior from (h, z) (B, D), (B, S*K), no observation.
 
         ``policy`` is either a function feat (B, F) -> action ids (B,) (a policy rollout, Algorithm 2 line 3)
-        or a (B, L) tensor of given action ids (an open-loop rollout of real actions).
+        or a (B, L) tensor of given action ids (an open-loop rollout of real actions). ``mode``: each step takes
+        the prior's mode instead of a sample, the one most likely future (the plan evaluator's).
         Returns feats (B, L+1, F) of s_hat_0..s_hat_L and actions (B, L); a_t leads from s_hat_t to s_hat_{t+1}.
         """
         feats, actions = [self.feat(h, z)], []
         for t in range(horizon):
             a = policy[:, t] if torch.is_tensor(policy) else policy(feats[-1])  # (B,)
             h = self.step(h, z, F.one_hot(a, self.A).float())  # (B, D)
-            z = self.sample_prior(h, generator)  # (B, S*K): the prior, never the posterior
+            z = self.prior_mode(h) if mode else self.sample_prior(h, generator)  # (B, S*K): never the posterior
             feats.append(self.feat(h, z)), actions.append(a)
         return torch.stack(feats, 1), torch.stack(actions, 1)
 
@@ -705,9 +709,9 @@ class Translator(nn.Module):
         feats (R, M, F) are encoded once. lengths (R,): one sentence per row, translating its first
         lengths[r] latents; or (R, P): P sentences per row, e.g. all prefixes of a plan, which then share one
         encoder pass and one set of cross-attention keys/values.
-        goal (k,) word ids, for the language reward, which only needs the first prefix of each plan that
-        entails the goal: a sentence that has said the goal ends there, and so do the longer prefixes of its
-        plan (their words are left unfinished: the reward never reads them).
+        goal: the word ids of each clause (goal_word_ids), for the language reward, which only needs the first
+        prefix of each plan that entails the goal: a sentence that has said the goal ends there, and so do the
+        longer prefixes of its plan (their words are left unfinished: the reward never reads them).
         Returns word ids after BOS, (R, n) or (R, P, n), n < max_tokens, pad after each EOS.
         """
         R, M, _ = feats.shape
@@ -728,9 +732,9 @@ class Translator(nn.Module):
             tokens = self.head(self.dec_norm(x)).float().argmax(-1).masked_fill(done, self.pad)  # (r, P)
             out[rows, :, n] = tokens
             done = done | (tokens == self.eos)
-            if goal is not None and n + 1 >= len(goal):
-                just_said = (out[rows, :, n + 1 - len(goal):n + 1] == goal).all(-1)  # (r, P) said the goal now
-                done = done | (torch.cummax(just_said.long(), 1).values > 0)  # ... and every longer prefix
+            if goal is not None:
+                said = entails(out[rows, :, :n + 1].flatten(0, 1), goal).view(len(rows), -1)  # (r, P) by now
+                done = done | (torch.cummax(said.long(), 1).values > 0)  # ... and every longer prefix
             going = ~done.all(1)  # (r,) rows with a sentence still being written
             if not bool(going.any()):
                 break
@@ -1041,13 +1045,29 @@ def start_state(wm, obs, batch):
     belief = PosteriorFilter(wm).reset(obs)
     return belief.h.expand(batch, -1), wm.rssm.sample(belief.post.expand(batch, -1, -1))
 
+def goal_word_ids(vocab, goal, device):
+    """The word ids of each clause of a goal ((colour, type) each, narrators.parse_babyai_goal), as the narrator
+    says them: a list of (k,) tensors, one for a single goal."""
+    return [torch.tensor(vocab.encode(f"go to the {c} {t}")[1:-1], device=device) for c, t in goal]
+
 def entails(ids, goal_ids):
-    """The paper's entailment: the goal is a substring of the translation (here: of its word ids).
-    ids (W, n), goal_ids (k,) -> (W,) bool."""
-    k = len(goal_ids)
-    if ids.shape[1] < k:
-        return torch.zeros(len(ids), dtype=torch.bool, device=ids.device)
-    return (ids.unfold(1, k, 1) == goal_ids.to(ids.device)).all(-1).any(-1)
+    """Whether a translation says the goal's clauses in order, other words between them allowed (here: on word ids).
+    For one clause this is the paper's entailment, the goal a substring of the translation. A sequence is read in
+    order, not as one substring, because the narrator also says the objects visited between two clauses ("go to
+    the red key then go to the grey box then go to the blue ball" did go to the key, then to the ball).
+    ids (W, n), goal_ids: a list of (k,) clause ids -> (W,) bool."""
+    W, n = ids.shape
+    entailed = torch.ones(W, dtype=torch.bool, device=ids.device)
+    start = torch.zeros(W, dtype=torch.long, device=ids.device)  # (W,) where the next clause may begin
+    for clause in goal_ids:
+        k = len(clause)
+        if n < k:
+            return torch.zeros(W, dtype=torch.bool, device=ids.device)
+        at = torch.arange(n - k + 1, device=ids.device)  # (n-k+1,)
+        said = (ids.unfold(1, k, 1) == clause.to(ids.device)).all(-1) & (at >= start[:, None])  # (W, n-k+1)
+        entailed &= said.any(-1)
+        start = torch.where(said, at, n).min(-1).values + k  # (W,) just after its first saying
+    return entailed
 
 def first_hit_reward(hit):
     """Section 5.1: reward 1 at the first s_t whose prefix translation entails the goal, continues 0 from there.
@@ -1116,10 +1136,11 @@ def posterior_features(wm, flat, chunk=650):
 
 def train_extrinsic_reward(wm, flat, goal_obj, cfg, rng, updates=2000, batch=1024):
     """Label the exploration data with the true goal test and train a reward head on the frozen latents.
-    The reward of arriving in s_t is whether s_t satisfies the goal."""
+    The reward of arriving in s_t is whether the goal is done in s_t (a sequence: its last clause, after the others:
+    the latents must carry what came before)."""
     feats = posterior_features(wm, flat)  # (n, F)
-    labels = torch.as_tensor(envs.babyai_goal_reached(flat["narrator_state"], *goal_obj), dtype=torch.float32,
-                             device=cfg.device)  # (n,)
+    labels = torch.as_tensor(envs.babyai_goal_reached(flat["narrator_state"], goal_obj, flat["is_first"]),
+                             dtype=torch.float32, device=cfg.device)  # (n,)
     head = TwoHotHead(feats.shape[1], cfg.hidden).to(cfg.device)
     opt = torch.optim.Adam(head.parameters(), lr=1e-3, fused=True)
     for _ in range(updates):
@@ -1213,31 +1234,45 @@ def evaluate_translation(wm, episodes, narrate, cfg: Config, rng):
 
 @torch.no_grad()
 def evaluate_policy(env, wm, actor, goal_obj, horizon, episodes, seed):
-    """Real-environment success (Section 6.1.2): episodes of at most ``horizon`` steps with the policy's
-    sampled actions; success = facing the goal object at some step."""
+    """Real-environment success (Section 6.1.2): episodes of at most ``horizon`` steps with the policy's sampled
+    actions; success as minigrid's own verifier judges it (envs.babyai_verifier): for one clause, facing the goal
+    object at some step; for a sequence, facing its objects in order."""
     _, gen = eval_generators(seed, next(wm.parameters()).device)
     successes, belief = 0, PosteriorFilter(wm, gen)
     for _ in range(episodes):
-        obs, info = env.reset()
+        obs, _ = env.reset()
         belief.reset(obs)
+        check, status = envs.babyai_verifier(env, goal_obj), "continue"
         for _ in range(horizon):
-            if envs.babyai_goal_reached(info["narrator_state"], *goal_obj):
+            action = int(actor.sample(belief.feat, gen))
+            env_step(env, belief, action)
+            status = check.verify(action)
+            if status != "continue":
                 break
-            _, _, info = env_step(env, belief, int(actor.sample(belief.feat, gen)))
-        successes += bool(envs.babyai_goal_reached(info["narrator_state"], *goal_obj))
+        successes += status == "success"
     return successes
+
+@torch.no_grad()
+def say_plan(wm, actor, belief, horizon, plan_lengths):
+    """What the agent says before acting: ``horizon`` steps imagined from the belief's state with the greedy actor and
+    the prior's mode, cut where the model predicts the episode ends (``plan_lengths``), and their translation.
+    The mode and the greedy actor are the paper's authors' deterministic evaluation: the one most likely future,
+    the same every time from one state (sampling is for the stochastic evaluation, below).
+    Returns the plan's actions (a list of up to ``horizon`` ids) and its sentence."""
+    feats, actions = wm.rssm.imagine(belief.h, belief.z, horizon, actor.greedy, mode=True)  # (1, L+1, F), (1, L)
+    n = int(plan_lengths(wm, feats)[0])  # latent states of the plan, up to its predicted end
+    return actions[0, :n - 1].tolist(), translate(wm, feats[:, :n], torch.tensor([n], device=feats.device))[0]
 
 @torch.no_grad()
 def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_end=None, episodes=1, frames=0):
     """Plan translation vs plan execution (supplementary Algorithm 1, research question 1).
 
-    From the posterior of the current real state, imagine ``horizon`` steps with the greedy actor and
-    translate the plan (what the agent says before acting); execute the same actions open-loop in the real
-    env and narrate the real states; score sentence BLEU-4; start the next plan from the new real state.
+    From the posterior of the current real state, say the plan (``say_plan``); execute its actions open-loop in the
+    real env and narrate the real states; score sentence BLEU-4; start the next plan from the new real state.
     As in the paper, this repeats "until either the episode actually terminates, or the world model predicts
     the episode terminates": ``plan_lengths(wm, feats)`` says where the model predicts the end (one of the
-    plan_lengths_* functions), ``real_end(info)`` ends the real episode beyond the env's own flags (a BabyAI
-    mission ends at its goal). A plan's score compares its translation (up to the predicted end) with the
+    plan_lengths_* functions), ``real_end(episode record so far)`` ends the real episode beyond the env's own flags
+    (a BabyAI mission ends at its goal). A plan's score compares its translation (up to the predicted end) with the
     narration of its execution; a plan the real episode cuts short, an end the model did not foresee, is scored
     against the narration of the steps that happened: it said more than happened.
     Returns the plans (what was said, what happened, where in which episode; the first ``frames`` plans also
@@ -1246,22 +1281,20 @@ def evaluate_plans(env, wm, actor, narrate, horizon, plan_lengths, seed, real_en
     rng, gen = eval_generators(seed, next(wm.parameters()).device)
     plans, records, belief = [], [], PosteriorFilter(wm, gen)
     for episode in range(episodes):
-        obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)  # stochastic envs draw from it
+        obs, info = env.reset(seed=int(rng.integers(2 ** 31)) if episode == 0 else None)  # later resets go on from it
         belief.reset(obs)
         ep, done = start_episode(obs, info, rewarded=True), False
         while not done:
-            feats, actions = wm.rssm.imagine(belief.h, belief.z, horizon, actor.greedy, gen)  # (1, L+1, F), (1, L)
-            n = int(plan_lengths(wm, feats)[0])  # latent states of the plan, up to its predicted end
-            sentence = translate(wm, feats[:, :n], torch.tensor([n], device=feats.device))[0]
+            actions, sentence = say_plan(wm, actor, belief, horizon, plan_lengths)
             start, shown = len(ep["is_first"]) - 1, [env.frame()] if len(plans) < frames else None
-            for action in actions[0, :n - 1].tolist():
+            for action in actions:
                 _, done, info = env_step(env, belief, action, ep)
                 if shown is not None:
                     shown.append(env.frame())
-                done = done or bool(real_end and real_end(info))
+                done = done or bool(real_end and real_end(ep))
                 if done:
                     break
-            done = done or n - 1 < horizon
+            done = done or len(actions) < horizon
             narration = narrate(np.array(ep["narrator_state"][start:]))
             plans.append({"episode": episode, "start": start, "steps": len(ep["is_first"]) - 1 - start,
                           "plan": sentence, "narration": narration, "bleu4": sentence_bleu4(sentence, narration),
@@ -1280,24 +1313,10 @@ def plan_texts(plans):
     return [{k: v for k, v in p.items() if k != "frames"} for p in plans]
 
 def constant_sentence(narrations):
-    """The most frequent narration: the best a translator that always says one sentence could pick."""
-    return collections.Counter(narrations).most_common(1)[0][0]
-
-@torch.no_grad()
-def posterior_window_scores(wm, records, narrate, length, generator):
-    """Translations of the posterior latents of consecutive ``length``-state windows of whole episodes (here the
-    evaluation's, never replayed) vs their narration: BLEU-4 and exact match."""
-    hyps, refs = [], []
-    for ep in records:
-        batch = to_torch({k: v[None] for k, v in ep.items()}, wm.encoder.keys, wm.cfg.device)
-        feat, _, _ = wm.observe(batch, generator)
-        T = feat.shape[1]  # (1, T, F)
-        windows = np.array([(0, s, min(length, T - s)) for s in range(0, T, length)])  # (W, 3)
-        window_feats, lengths = gather_windows(feat, windows, length)  # (W, M, F), (W,)
-        hyps += translate(wm, window_feats, lengths)
-        refs += [narrate(ep["narrator_state"][s:s + n]) for _, s, n in windows]
-    bleu, exact = scores(hyps, refs)
-    return float(bleu.mean()), float(exact.mean())
+    """The one sentence a translator that ignores the latents would best say: the narration with the highest mean
+    BLEU-4 against all of them (their BLEU medoid). Not simply the most frequent one: BLEU's brevity penalty makes
+    a short frequent sentence ("i will stay in place") score low against the longer ones."""
+    return max(sorted(set(narrations)), key=lambda c: np.mean([sentence_bleu4(c, n) for n in narrations]))
 
 def achievements_unlocked(record):
     """Names of the Crafter achievements an episode record unlocked."""
@@ -1309,32 +1328,23 @@ def types_picked_up(record):
     held = np.unique(record["narrator_state"][:, envs.THOR_STATE["held"]]).astype(int)  # numbered from 1, 0: none
     return [envs.THOR_TYPES[i - 1] for i in held if i > 0]
 
-def random_policy_episodes(env, episodes, seed):
-    """What a uniform-random policy does in the same env: episode records."""
-    return explore(env, episodes * env.max_steps, np.random.default_rng(seed), True, "random policy", episodes)
-
 @torch.no_grad()
 def evaluate_plan_translation(env, wm, actor, cfg: Config, seed, narrate, unlocked):
     """Research question 1 on Crafter and AI2THOR: the plan evaluator on ``eval_episodes`` episodes of ``horizon``-step
-    plans (16 latent states, the paper's), the score of one constant sentence on the same narrations, the posterior
-    translations of the evaluation episodes, the evaluation return and what it unlocked (``unlocked(record)``:
-    Crafter's achievements, AI2THOR's object types picked up) beside a random policy's."""
+    plans (16 latent states, the paper's); beside it, on the same narrations, the best constant sentence (what a
+    translator that ignores the latents scores) and the share of plans narrated exactly so; the evaluation return and
+    what it unlocked (``unlocked(record)``: Crafter's achievements, AI2THOR's object types picked up)."""
     plans, records = evaluate_plans(env, wm, actor, narrate, cfg.horizon, plan_lengths_from_continue, seed,
                                     episodes=cfg.eval_episodes)
     narrations = [p["narration"] for p in plans]
     constant = constant_sentence(narrations)
-    posterior_bleu4, posterior_exact = posterior_window_scores(wm, records, narrate, cfg.horizon + 1,
-                                                               eval_generators((*seed, 1), cfg.device)[1])
-    randoms = random_policy_episodes(env, cfg.eval_episodes, seed)
     unlocks = [unlocked(r) for r in records]
     return {"plan_bleu4": float(np.mean([p["bleu4"] for p in plans])),
             "constant_bleu4": float(np.mean([sentence_bleu4(constant, n) for n in narrations])), "constant": constant,
+            "constant_share": float(np.mean([n == constant for n in narrations])),
             "exact_match": float(np.mean([p["plan"] == p["narration"] for p in plans])), "plans_scored": len(plans),
-            "posterior_bleu4": posterior_bleu4, "posterior_exact_match": posterior_exact,
             "return": float(np.mean([r["reward"].sum() for r in records])),
             "achievements": float(np.mean([len(u) for u in unlocks])), "unlocked": sorted(set(sum(unlocks, []))),
-            "random_return": float(np.mean([r["reward"].sum() for r in randoms])),
-            "random_achievements": float(np.mean([len(unlocked(r)) for r in randoms])),
             "examples": plan_texts(plans[:5])}
 
 evaluate_crafter = functools.partial(evaluate_plan_translation, narrate=narrators.narrate_crafter,
@@ -1344,17 +1354,13 @@ evaluate_thor = functools.partial(evaluate_plan_translation, narrate=narrators.n
 def plot_plan_translation(evals, path, title):
     """The paper's Figure 2, for one run: plan BLEU-4 and evaluation return vs env steps."""
     plot_curves(evals, "env_steps", [("BLEU-4", [("plan_bleu4", "o-", "plan translation vs execution"),
-                                                 ("posterior_bleu4", "s-", "posterior windows"),
-                                                 ("constant_bleu4", "k--", "one constant sentence")], (0, 1)),
-                                     ("evaluation return", [("return", "o-", "agent"),
-                                                            ("random_return", "k--", "random policy")], None)],
-                path, title)
+                                                 ("constant_bleu4", "k--", "the best constant sentence")], (0, 1)),
+                                     ("evaluation return", [("return", "o-", "agent")], None)], path, title)
 
 def plan_summary(final, unlocks="achievements unlocked"):
-    return (f"final plan BLEU-4 {final['plan_bleu4']:.2f} (constant sentence {final['constant_bleu4']:.2f}; exact "
-            f"match {100 * final['exact_match']:.0f}%; posterior windows {final['posterior_bleu4']:.2f}), evaluation "
-            f"return {final['return']:.2f} (random policy {final['random_return']:.2f}), {unlocks} "
-            f"{final['achievements']:.1f} per episode (random {final['random_achievements']:.1f}): "
+    return (f"final plan BLEU-4 {final['plan_bleu4']:.2f} (best constant sentence {final['constant_bleu4']:.2f}, "
+            f"narrating {100 * final['constant_share']:.0f}% of plans; exact match {100 * final['exact_match']:.0f}%), "
+            f"evaluation return {final['return']:.2f}, {unlocks} {final['achievements']:.1f} per episode: "
             f"{', '.join(final['unlocked']) or 'none'}")
 
 # --- The stochastic evaluation (supplementary Algorithm 2, research question 2) --------------------------
@@ -1683,15 +1689,16 @@ def goal_reward(cfg: Config, wm, goal_obj, wm_path, rng):
     print(f"extrinsic reward head trained on {replay_path} (goal test true on {100 * rate:.2f}% of steps)")
     return functools.partial(extrinsic_reward, head)
 
-def goal_reached(info, goal_obj):
-    return envs.babyai_goal_reached(info["narrator_state"], *goal_obj)
+def goal_reached(episode, goal_obj):
+    """Whether an episode so far (start_episode's record) has just done the goal: where the plan evaluator stops."""
+    return bool(envs.babyai_goal_reached(np.array(episode["narrator_state"]), goal_obj)[-1])
 
 def policy_phase(wm, cfg: Config, spec: EnvSpec, goal_obj, wm_path):
     """Section 6.1.2, second half (Algorithm 2): a fresh actor-critic for one goal, trained only inside the
     frozen world model, evaluated in the real environment every ``eval_every`` updates."""
     out_dir = os.path.join(os.path.dirname(wm_path), f"policy-{cfg.goal.replace(' ', '_')}-{cfg.reward}")
     os.makedirs(out_dir, exist_ok=True)
-    goal_ids = torch.tensor(wm.vocab.encode(cfg.goal)[1:-1], device=cfg.device)
+    goal_ids = goal_word_ids(wm.vocab, goal_obj, cfg.device)
     torch.manual_seed(cfg.seed)  # the same policy whether the world model was trained in this process or reused
     reward_fn = goal_reward(cfg, wm, goal_obj, wm_path, np.random.default_rng(cfg.seed))
     ac = ActorCritic(wm.feat_size, wm.actions, cfg).to(cfg.device)
@@ -1753,12 +1760,23 @@ def online_report(cfg: Config, spec: EnvSpec, wm, ckpt, path, trained):
     print(spec.summary(final))
 
 def check_goal(cfg: Config, spec: EnvSpec):
-    """The goal normalised to the narrator's words, or a one-line error naming the goals on offer."""
+    """The goal normalised to the narrator's words, or a one-line error: which clause is wrong, what is on offer."""
     offered = narrators.babyai_goals(spec.make(cfg).objects())
     goal = narrators.normalise(cfg.goal)
-    if goal in offered:
+    clauses = narrators.goal_clauses(goal)  # people write "..., then ...": the comma goes with the punctuation
+    wrong = [i for i, clause in enumerate(clauses) if clause not in offered]
+    if not goal:
+        problem = "--goal is empty"
+    elif len(clauses) > 3:
+        problem = f"--goal has {len(clauses)} clauses; a sequence has two or three, joined by 'then'"
+    elif wrong:
+        which = f"clause {wrong[0] + 1} of {len(clauses)}: " if len(clauses) > 1 else ""
+        problem = f"{which}the narrator can never say {clauses[wrong[0]]!r} in layout {cfg.layout_seed}"
+    elif len(set(clauses)) < len(clauses):
+        twice = next(c for c in clauses if clauses.count(c) > 1)
+        problem = f"--goal says {twice!r} twice; the narrator names each object once, so a sequence visits each once"
+    else:
         return goal, None
-    problem = "--goal is empty" if not goal else f"the narrator can never say {goal!r} in layout {cfg.layout_seed}"
     return None, f"error: {problem}; this layout offers: {', '.join(offered)}"
 
 def interrupted(signum, frame):
@@ -2004,6 +2022,13 @@ class MixturePriorRSSM(RSSM):
         logits = out[..., self.C:].unflatten(-1, (self.C, -1))  # (..., C, S*K)
         chosen = logits.gather(-2, c[..., None].expand(*c.shape, logits.shape[-1]))[..., 0, :]  # (..., S*K)
         return self.sample(self.log_probs(chosen), generator)
+
+    def prior_mode(self, h):
+        """The most probable component's most probable groups, one-hot: (..., D) -> (..., S*K)."""
+        log_weights, groups = self.prior(h)  # (..., C), (..., C, S, K)
+        c = log_weights.argmax(-1)[..., None, None, None]  # (..., 1, 1, 1)
+        best = torch.take_along_dim(groups, c, dim=-3)[..., 0, :, :]  # (..., S, K)
+        return F.one_hot(best.argmax(-1), self.K).float().flatten(-2)  # (..., S*K)
 
     @staticmethod
     def kl(post, log_weights, prior):

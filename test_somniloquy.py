@@ -175,6 +175,12 @@ def test_a_prior_mixture_samples_coherent_outcomes_and_its_kl_bound_is_exact_for
         independent.prior_net[-1].bias.copy_(torch.log(F.one_hot(outcomes, 3).float().mean(0) + 1e-9).flatten())
     z = independent.sample_prior(torch.zeros(4000, 8)).unflatten(-1, (4, 3)).argmax(-1)
     assert (z[:, None] == outcomes).all(-1).any(-1).float().mean() < 0.15  # mostly chimeras: 2 * (1/2)^4 = 1/8
+    likelier, likeliest = copy.deepcopy(rssm), copy.deepcopy(independent)
+    with torch.no_grad():  # the mode: the likelier component's outcome; DreamerV3's, each group's likeliest class
+        likelier.prior_net[-1].bias[:2] = torch.tensor([0.0, 1.0])
+        likeliest.prior_net[-1].bias.copy_(torch.log(torch.tensor([[0.2, 0.5, 0.3]] * 4)).flatten())
+    assert likelier.prior_mode(torch.zeros(3, 8)).unflatten(-1, (4, 3)).argmax(-1).tolist() == [[2, 2, 1, 1]] * 3
+    assert likeliest.prior_mode(torch.zeros(3, 8)).tolist() == [[0.0, 1.0, 0.0] * 4] * 3
     post, logits = torch.randn(5, 4, 3).log_softmax(-1), torch.randn(5, 4, 3).log_softmax(-1)
     assert torch.allclose(S.MixturePriorRSSM.kl(post, torch.zeros(5, 1), logits[:, None]), S.kl_categorical(post, logits))
     weights, both = rssm.prior(torch.zeros(5, 8))  # (5, 2), (5, 2, 4, 3)
@@ -295,6 +301,87 @@ def test_babyai_fixed_layout_no_reward_no_termination():
          "go to the blue ball", "go to the purple box", "go to the red box"])
 
 
+TO_THE_PURPLE_BOX, THEN_TO_THE_RED_BOX = [0, 0, 2, 2, 1], [1, 2, 0]  # layout 100, from the start pose
+
+
+class ScriptedActor:
+    """An actor that plays a fixed list of actions (then turns left), whatever it sees."""
+
+    def __init__(self, actions):
+        self.actions = iter(actions)
+
+    def sample(self, feat, generator=None):
+        return torch.full(feat.shape[:1], next(self.actions, 0))
+
+
+def test_real_success_of_a_sequence_is_minigrids_verifier_in_order():
+    wm, _ = tiny_world_model("babyai")
+    env, path = envs.make_env("babyai", 100), TO_THE_PURPLE_BOX + THEN_TO_THE_RED_BOX
+    box_then_box, wrong_order = (("purple", "box"), ("red", "box")), (("red", "box"), ("purple", "box"))
+    for goal, success in ((box_then_box, 1), (wrong_order, 0), (box_then_box[1:], 1), (box_then_box[:1], 1)):
+        assert S.evaluate_policy(env, wm, ScriptedActor(path), goal, len(path), 1, seed=0) == success, goal
+    _, info = env.reset()
+    states = [info["narrator_state"]] + [env.step(a)[-1]["narrator_state"] for a in path]
+    assert np.flatnonzero(envs.babyai_goal_reached(states, box_then_box)).tolist() == [8]  # the same test on states
+    assert not envs.babyai_goal_reached(states, wrong_order).any()
+    three = (*box_then_box, ("blue", "ball"))  # minigrid's BeforeInstr nested: (a then b) then c
+    then_to_the_blue_ball = [0, 2, 2, 1, 2, 2, 2, 1]
+    for goal, success in ((three, 1), ((three[1], three[0], three[2]), 0)):
+        assert S.evaluate_policy(env, wm, ScriptedActor(path + then_to_the_blue_ball), goal, 16, 1, seed=0) == success
+
+
+def test_goal_sequences_are_parsed_and_what_the_narrator_cannot_say_refused():
+    babyai = S.ENVS["babyai"]
+    for typed in ("go to the red key, then go to the blue ball", "Go to the red key then go to the blue ball.",
+                  '"go to the red key,then go to the blue ball"'):
+        goal, error = S.check_goal(S.parse_config(["--goal", typed]), babyai)
+        assert (goal, error) == ("go to the red key then go to the blue ball", None)
+        assert narrators.parse_babyai_goal(goal) == (("red", "key"), ("blue", "ball"))
+    three = "go to the red key then go to the blue ball then go to the purple box"
+    assert S.check_goal(S.parse_config(["--goal", three]), babyai)[0] == three
+    for typed, problem in (("go to the red key then go to the grey ball", "clause 2 of 2: the narrator can never say "
+                                                                           "'go to the grey ball' in layout 100"),
+                           ("go to the red key then", "clause 2 of 2"),
+                           ("go to the red key and then go to the blue ball", "clause 1 of 2"),
+                           ("go to the red key then go to the blue ball then go to the red key", "twice"),
+                           (" then ".join(["go to the red key", "go to the blue ball", "go to the red box",
+                                           "go to the green ball"]), "4 clauses")):
+        goal, error = S.check_goal(S.parse_config(["--goal", typed]), babyai)
+        assert goal is None and problem in error and "this layout offers: go to the blue ball" in error, error
+
+
+def test_a_sequence_is_entailed_by_its_clauses_in_order_with_visits_between():
+    goal = S.goal_word_ids(BABYAI_VOCAB, (("red", "key"), ("blue", "ball")), "cpu")
+    said = ["i will move around and go to the red key then go to the blue ball",  # in order
+            "i will move around and go to the red key then go to the red box then go to the blue ball",  # a visit between
+            "i will move around and go to the blue ball then go to the red key",  # out of order
+            "i will move around and go to the red key",  # the last clause missing
+            "i will move around and go to the blue ball then go to the red key then go to the blue ball"]  # in order later
+    ids = [BABYAI_VOCAB.encode(s)[1:] for s in said]
+    padded = torch.full((len(ids), max(map(len, ids))), PAD)
+    for i, seq in enumerate(ids):
+        padded[i, :len(seq)] = torch.tensor(seq)
+    assert S.entails(padded, goal).tolist() == [True, True, False, False, True]
+
+
+def test_first_hit_reward_of_a_sequence_lands_where_its_last_clause_is_first_said():
+    class Says:  # prefix length -> sentence: the key from 2 latents on, then the ball from 4 on
+        def greedy(self, feats, lengths, goal=None):
+            words = lambda n: "i will move around" + " and go to the red key" * (n >= 2) + " then go to the blue ball" * (n >= 4)  # noqa: E731,E501
+            seqs = [[BABYAI_VOCAB.encode(words(int(n)))[1:] for n in row] for row in lengths.view(len(feats), -1)]
+            out = torch.full((len(seqs), len(seqs[0]), 20), PAD)
+            for r, row in enumerate(seqs):
+                for p, seq in enumerate(row):
+                    out[r, p, :len(seq)] = torch.tensor(seq)
+            return out
+    goal = S.goal_word_ids(BABYAI_VOCAB, (("red", "key"), ("blue", "ball")), "cpu")
+    reward, cont = S.translation_reward(types.SimpleNamespace(translator=Says()), stub_feats(2, 6), goal)
+    assert reward.tolist() == [[0, 0, 0, 1, 0, 0]] * 2  # s_3: the prefix of 4 latents says the ball after the key
+    assert cont.tolist() == [[1, 1, 1, 0, 0, 0]] * 2
+    first = S.translation_reward(types.SimpleNamespace(translator=Says()), stub_feats(2, 6), goal[:1])[0]
+    assert first.tolist() == [[0, 1, 0, 0, 0, 0]] * 2  # the first clause alone: s_1
+
+
 def test_scripted_path_to_the_purple_box():
     env = envs.make_env("babyai", 100)
     _, info = env.reset()
@@ -302,8 +389,7 @@ def test_scripted_path_to_the_purple_box():
     for action in [0, 0, 2, 2, 1]:  # left, left (face west), forward x2 to (4, 6), right (face north)
         states.append(env.step(action)[-1]["narrator_state"])
     states = np.array(states)
-    assert envs.babyai_goal_reached(states[-1], "purple", "box")
-    assert not envs.babyai_goal_reached(states[:-1], "purple", "box").any()
+    assert envs.babyai_goal_reached(states, [("purple", "box")]).tolist() == [False] * 5 + [True]
     assert narrate_babyai(states) == "i will move around and go to the purple box"
     assert "go to the purple box" not in narrate_babyai(states[:-1])
 
@@ -345,7 +431,7 @@ def test_goals_as_people_type_them_become_the_narrators_words():
 
 
 def test_goal_parsing():
-    assert narrators.parse_babyai_goal("Go to the blue ball") == ("blue", "ball")
+    assert narrators.parse_babyai_goal("Go to the blue ball") == (("blue", "ball"),)
     for bad in ("go to the blue dragon", "fetch the blue ball", "go to the ball"):
         with pytest.raises(ValueError):
             narrators.parse_babyai_goal(bad)
@@ -595,6 +681,13 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
                         "--world-model", os.path.join(run_dir, "world_model.pt"), cwd=tmp_path)
     assert explicit.returncode == 0, explicit.stderr
     assert os.path.exists(os.path.join(run_dir, "policy-go_to_the_red_key-naive", "report.json"))
+    sequence = run_main(*TINY_POLICY, "--goal", "Go to the red key, then go to the blue ball", "--reward", "extrinsic",
+                        "--world-model", os.path.join(run_dir, "world_model.pt"), cwd=tmp_path)
+    assert sequence.returncode == 0 and "reusing the world model" in sequence.stdout, sequence.stderr
+    assert sequence.stdout.strip().splitlines()[-1].startswith("real success ")
+    report = json.load(open(os.path.join(run_dir, "policy-go_to_the_red_key_then_go_to_the_blue_ball-extrinsic",
+                                         "report.json")))
+    assert report["goal"] == "go to the red key then go to the blue ball" and 0 <= report["real_success"] <= 2
     before = sorted(os.listdir(run_dir))
     other = run_main(*TINY, "--deter", "48", "--run-dir", run_dir, cwd=tmp_path)
     assert other.returncode == 2 and "--deter 32" in other.stderr and "Traceback" not in other.stderr
@@ -625,7 +718,7 @@ def test_prefix_encoding_equals_encoding_the_prefix_alone():
 # --- language goal -> reward (Section 5.1, Algorithm 2) ---------------------------------------------------
 
 GOAL = "go to the blue ball"
-GOAL_IDS = torch.tensor(BABYAI_VOCAB.encode(GOAL)[1:-1])
+GOAL_IDS = [torch.tensor(BABYAI_VOCAB.encode(GOAL)[1:-1])]  # one clause
 
 
 def test_exact_match_by_window_length_quarters():
@@ -719,9 +812,9 @@ def test_extrinsic_reward_head_learns_the_true_goal_test():
     for _ in range(20):
         replay.add_episode(S.finish_episode(ep))
     torch.manual_seed(1)
-    head, rate = S.train_extrinsic_reward(wm, replay.flat, ("purple", "box"), cfg, np.random.default_rng(0),
+    head, rate = S.train_extrinsic_reward(wm, replay.flat, [("purple", "box")], cfg, np.random.default_rng(0),
                                           updates=1500, batch=256)
-    labels = envs.babyai_goal_reached(replay.flat["narrator_state"], "purple", "box")
+    labels = envs.babyai_goal_reached(replay.flat["narrator_state"], [("purple", "box")])
     assert rate == pytest.approx(labels.mean())
     torch.manual_seed(1)  # the same posterior samples as in training: an untrained model's z is noise
     predicted = head.predict(S.posterior_features(wm, replay.flat))
@@ -746,14 +839,15 @@ def test_goal_the_narrator_cannot_say_is_refused_at_once(tmp_path, goal):
     assert not os.path.exists(tmp_path / "run")
 
 
-def test_reward_decoding_with_a_goal_gives_the_same_first_hits():
+@pytest.mark.parametrize("clauses", [[(2, 4)], [(1, 2), (3, 5)]])
+def test_reward_decoding_with_a_goal_gives_the_same_first_hits(clauses):
     torch.manual_seed(0)
     wm, cfg = tiny_world_model()
     wm.eval()
     feats = torch.randn(8, 7, wm.translator.embed_latent.in_features)
     lengths = torch.arange(2, 8).expand(8, 6)
     full = wm.translator.greedy(feats, lengths)  # (8, 6, n)
-    vocab_goal = full[0, 3, 2:4]  # whatever two words the untrained translator says: a stand-in goal
+    vocab_goal = [full[0, 3, a:b] for a, b in clauses]  # whatever words the untrained translator says: a stand-in goal
     hits_full = S.entails(full.flatten(0, 1), vocab_goal).view(8, 6)
     short = wm.translator.greedy(feats, lengths, goal=vocab_goal)
     hits_short = S.entails(short.flatten(0, 1), vocab_goal).view(8, 6)
@@ -946,8 +1040,26 @@ def test_plan_evaluation_stops_where_the_model_or_the_episode_ends():
     assert [p["steps"] for p in last] == [14]  # an end predicted at the plan's last step but one still ends it
     steps = iter(range(1, 100))
     real, _ = S.evaluate_plans(env, wm, actor, narrate_babyai, 15, whole_plan, seed=0,
-                               real_end=lambda info: next(steps) == 20)
+                               real_end=lambda episode: next(steps) == 20)
     assert [p["steps"] for p in real] == [15, 5]  # the real episode ends at its 20th step
+
+
+def test_a_plan_said_twice_from_one_state_is_the_same_plan_and_sentence():
+    # the deterministic evaluation imagines the prior's mode with the greedy actor: no draw may change the plan
+    wm, cfg = tiny_world_model("babyai", "--horizon", "15")
+    wm.eval()
+    actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
+    belief = S.PosteriorFilter(wm, torch.Generator().manual_seed(0))
+    belief.reset(envs.make_env("babyai").reset(seed=0)[0])
+    whole_plan = lambda wm, feats: torch.tensor([feats.shape[1]])  # noqa: E731
+    said = []
+    for seed in range(3):
+        torch.manual_seed(seed)  # whatever torch's global generator holds
+        said.append(S.say_plan(wm, actor, belief, 15, whole_plan))
+    assert said[0] == said[1] == said[2] and len(said[0][0]) == 15
+    sampled = [wm.rssm.imagine(belief.h, belief.z, 15, actor.greedy, torch.Generator().manual_seed(k))[0]
+               for k in range(2)]
+    assert not torch.equal(*sampled)  # where the prior is sampled, two dreams from one state differ
 
 
 def test_plan_evaluation_of_one_seed_draws_the_same_teleports():
@@ -966,7 +1078,7 @@ def test_plan_evaluation_of_one_seed_draws_the_same_teleports():
     def landings(seed):
         _, records = S.evaluate_plans(envs.make_env("teleport"), wm, Scripted(), narrators.narrate_teleport, 3,
                                       lambda wm, feats: torch.tensor([feats.shape[1]]), seed=seed,
-                                      real_end=lambda info: info["narrator_state"][3] >= 0)
+                                      real_end=lambda episode: episode["narrator_state"][-1][3] >= 0)
         used = records[0]["narrator_state"][-1]  # (5,): x, y, direction, teleporter, destination
         assert used[3] == 0  # the blue one
         return int(used[4])
@@ -974,6 +1086,16 @@ def test_plan_evaluation_of_one_seed_draws_the_same_teleports():
     first = [landings(seed) for seed in range(8)]
     assert [landings(seed) for seed in range(8)] == first  # a third of a chance each that it held unseeded
     assert len(set(first)) > 1  # ... and the seed decides
+
+
+def test_the_constant_sentence_is_the_bleu_best_narration_not_the_most_frequent():
+    narrations = ["i will stay in place"] * 3 + [
+        "i will walk east and collect wood", "i will walk east and collect wood twice",
+        "i will walk east and collect stone", "i will walk east and collect wood then place a table"]
+    mean_bleu = {c: np.mean([S.sentence_bleu4(c, n) for n in narrations]) for c in narrations}
+    assert max(set(narrations), key=narrations.count) == "i will stay in place"  # most frequent: 3 of 7 ...
+    assert S.constant_sentence(narrations) == "i will walk east and collect wood"  # ... the brevity penalty
+    assert mean_bleu["i will walk east and collect wood"] == max(mean_bleu.values())  # keeps it from scoring best
 
 
 def test_predicted_plan_ends_from_the_continue_head_and_from_the_goal():
@@ -1372,9 +1494,9 @@ def test_a_resume_state_of_the_previous_format_is_refused_in_one_line(tmp_path):
 
 # --- Crafter -----------------------------------------------------------------------------------------------
 
-def crafter_rollout(env, actions):
+def crafter_rollout(env, actions, seed=None):
     """Frames and narrator states of one action sequence from reset, a step each (a new episode where one ends)."""
-    obs, info = env.reset()
+    obs, info = env.reset(seed=seed)
     frames, states = [obs["image"]], [info["narrator_state"]]
     for a in actions:
         obs, _, terminated, truncated, info = env.step(int(a))
@@ -1419,13 +1541,28 @@ def test_crafter_keeps_one_world_whatever_the_reset_seed():
     assert (first["image"] != other["image"]).any()
 
 
+def test_crafter_episodes_draw_their_own_creature_moves_from_the_reset_seed():
+    def creatures(env, seed=None):  # where every creature is after 40 steps of doing nothing
+        env.reset(seed=seed)
+        for _ in range(40):
+            env.step(0)
+        return sorted((type(o).__name__, tuple(o.pos)) for o in env._env._world.objects if o is not env._env._player)
+
+    env = envs.Crafter(0)
+    first = creatures(env, seed=5)
+    assert creatures(env) != first  # the next episode in the same world: the creatures walk otherwise
+    assert creatures(env, seed=5) == first == creatures(envs.Crafter(0), seed=5)  # the seed repeats them
+
+
 def test_crafter_snapshot_reset_gives_the_rollout_of_a_real_reset():
+    from gymnasium.utils import seeding
     actions = np.random.default_rng(2).integers(17, size=300)
     env = envs.Crafter(4)
     crafter_rollout(env, actions[:100])  # play a while, so the restored world is not just the untouched one
-    frames, _ = crafter_rollout(env, actions)  # a reset restored from the snapshot
+    frames, _ = crafter_rollout(env, actions, seed=9)  # a reset restored from the snapshot
     real = envs._OrderedCrafter(seed=4, length=envs.Crafter.max_steps)  # world generation itself
     expected = [real.reset()]
+    real._world.random.seed(int(seeding.np_random(9)[0].integers(2 ** 31)))  # the reset's creature seed
     for a in actions:  # one episode: crafter's own next reset would generate another world
         frame, _, done, _ = real.step(int(a))
         expected.append(frame)
@@ -1499,7 +1636,16 @@ def test_crafter_narrator_on_scripted_trajectories():
     assert narrate([at(s, 32, 32 - i) for i, s in enumerate(water)]) == "i will walk north and drink water"
     cow = [crafter_state(), crafter_state(view={(1, 0): "cow"}), crafter_state(food=9, eat_cow=1)]
     assert narrate([at(s, 32 + i, 32 + i) for i, s in enumerate(cow)]) == \
-        "i will walk south east and come next to a cow then eat a cow"
+        "i will walk south east and eat a cow"  # a cow wanders at random: coming next to one is not said
+    sapling = [crafter_state(), crafter_state(sapling=1, collect_sapling=1)]  # found by chance: not said either
+    assert narrate(sapling) == "i will stay in place"
+    walk = lambda cells: [at(crafter_state(), x, y) for x, y in cells]  # noqa: E731
+    sideways = walk([(32, 32), (33, 32), (34, 32), (34, 33), (35, 33), (36, 33)])  # 4 east, 1 south
+    assert narrate(sideways) == "i will walk east"  # the sector of the displacement, not the signs of its axes
+    assert narrate(walk([(32, 32), (33, 33), (34, 34), (35, 34)])) == "i will walk south east"  # 3 east, 2 south
+    turn = [crafter_state(), crafter_state()]
+    turn[1][envs.CRAFTER_STATE["facing"]] = (-1, 0)
+    assert narrate(turn) == "i will turn west"  # a move into a tree: no step, but it now faces west
     sleep = [at(crafter_state(energy=3), 32, 32), at(crafter_state(energy=3), 32, 32, True),
              at(crafter_state(energy=9), 32, 32, True), at(crafter_state(energy=9, wake_up=1), 32, 32)]
     assert narrate(sleep) == "i will stay in place and fall asleep then wake up"
@@ -1579,7 +1725,7 @@ def test_crafter_smoke_run_trains_online_scores_plans_and_refuses(tmp_path):
     first = run_cli(*TINY, *TINY_CRAFTER, "--run-dir", run_dir, cwd=tmp_path)
     assert first.returncode == 0, first.stderr
     last = first.stdout.strip().splitlines()[-1]
-    assert last.startswith("final plan BLEU-4") and "constant sentence" in last and "random policy" in last
+    assert last.startswith("final plan BLEU-4") and "best constant sentence" in last and "% of plans" in last
     assert "said before acting" in first.stdout
     for name in ("somniloquy.pt", "metrics.jsonl", "plan_bleu.png", "plans.png", "report.json"):
         assert os.path.exists(os.path.join(run_dir, name)), name
@@ -1887,8 +2033,10 @@ def test_thor_smoke_run_through_the_online_loop_with_the_scripted_stand_in(tmp_p
     assert last.startswith("final plan BLEU-4") and "object types picked up" in last
     for name in ("somniloquy.pt", "metrics.jsonl", "plan_bleu.png", "plans.png", "report.json"):
         assert os.path.exists(os.path.join(run_dir, name)), name
-    report = json.load(open(os.path.join(run_dir, "report.json")))  # +1 per type first held: return = types held
-    assert report["random_return"] > 0 and report["random_achievements"] == pytest.approx(report["random_return"])
+    thor = envs.Thor(controller=ScriptedThorController())
+    randoms = S.explore(thor, 120, np.random.default_rng(0), True, "random", 3)
+    returns = [r["reward"].sum() for r in randoms]  # +1 per type first held: return = types held
+    assert sum(returns) > 0 and returns == [len(S.types_picked_up(r)) for r in randoms]
     assert S.main(args) == 0 and "reusing the trained run" in capsys.readouterr().out
 
 

@@ -4,13 +4,15 @@ Trains Somniloquy online with the command a user would run, for both settings of
 (translation gradients into the world model, the default, and detached) in several worlds:
     python somniloquy.py --env crafter --world-seed W [--detach-translator]
 (in the run directories that command uses by default, so a finished default run is reused, not retrained, and
-a killed one goes on from its checkpoint), and collects from each run's metrics.jsonl: the plan-translation
-BLEU-4 of plans vs their execution, one constant sentence's BLEU-4 on the same narrations, exact match, the
-BLEU-4 of posterior windows of the evaluation episodes, evaluation return and achievements, and a random
-policy's return and achievements in the same world, against env steps.
+a killed one goes on from its checkpoint). From each run's metrics.jsonl: the plan-translation BLEU-4 of plans vs
+their execution, the best constant sentence's BLEU-4 on the same narrations and the share of plans it narrates,
+exact match, evaluation return and achievements, against env steps. From each final model (crafter_ceiling.py's
+analyse, the final evaluation redone): the ceiling of its plans, the BLEU-4 of their posterior windows, a random
+policy's return in the same world, and where the plans' shortfall lies. The skill is (plan - C) / (1 - C) for the
+best constant C: how much of what a constant leaves the plans say.
 
 Writes benchmark/results/crafter.{json,md,png}. Run from the repository root:
-    python benchmark/crafter_plans.py [--worlds 0 1] [--jobs 2] [-- extra flags for somniloquy.py]
+    python benchmark/crafter_plans.py [--worlds 0 1 2] [--jobs 2] [-- extra flags for somniloquy.py]
 --jobs 2 runs two trainings at once, one CPU thread each (their wall times then are not the default run's).
 A trial of other settings names itself: --tag NAME puts its runs in runs/benchmark-crafter-NAME/ and its results
 in benchmark/results/crafter-NAME.*, e.g. python benchmark/crafter_plans.py --tag cnn16 --worlds 0 -- --cnn-depth 16
@@ -20,25 +22,39 @@ in benchmark/results/crafter-NAME.*, e.g. python benchmark/crafter_plans.py --ta
 import argparse
 import json
 import os
-import resource
 
+from crafter_ceiling import analyse
 from online_runs import SETTINGS, machine, mean_std, parse_args, plot_settings, run_settings
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
-FINAL = ("plan_bleu4", "constant_bleu4", "exact_match", "posterior_bleu4", "return", "achievements",
-         "random_return", "random_achievements")
+CURVE = ("plan_bleu4", "constant_bleu4", "constant_share", "exact_match", "return", "achievements")
+COLUMNS = (("plan BLEU-4", "plan_bleu4", "{:.3f}"), ("skill", "skill", "{:.2f}"),
+           ("best constant", "constant_bleu4", "{:.3f}"), ("its share", "constant_share", "{:.0%}"),
+           ("ceiling", "ceiling_bleu4", "{:.2f}"), ("posterior windows", "posterior_bleu4", "{:.3f}"),
+           ("eval return", "return", "{:.2f}"), ("random return", "random_return", "{:.2f}"),
+           ("achievements", "achievements", "{:.1f}"), ("random achievements", "random_achievements", "{:.1f}"))
 
 
-def summarise(setting, world, run):
-    evals = run["evals"]
+def skill(plan, constant):
+    return (plan - constant) / (1 - constant)
+
+
+def summarise(setting, world, run, run_dir):
+    evals, final = run["evals"], analyse(run_dir, samples=8)
+    last = evals[-1]
     return {"setting": setting, "world": world, "wall_s": run["wall_s"], "train_s": run["timing"]["train_s"],
-            "final": {k: evals[-1][k] for k in (*FINAL, "unlocked", "constant", "plans_scored")},
-            "curve": [{k: r[k] for k in ("env_steps", *FINAL)} for r in evals]}
+            "peak_mb": run["peak_mb"],
+            "final": {**{k: last[k] for k in (*CURVE, "unlocked", "constant", "plans_scored")},
+                      "skill": skill(last["plan_bleu4"], last["constant_bleu4"]),
+                      **{k: final[k] for k in ("ceiling_bleu4", "posterior_bleu4", "random_return",
+                                               "random_achievements", "agree", "shortfall")},
+                      "analysed_plan_bleu4": final["plan_bleu4"]},
+            "curve": [{k: r[k] for k in ("env_steps", *CURVE)} for r in evals]}
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--worlds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--worlds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--tag", default="", help="a trial's name: its own run and result files")
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     args = parse_args(parser, OUT)
@@ -48,45 +64,51 @@ def main():
         else os.path.join("runs", f"crafter{'-detached' * (setting == 'detached')}-world{world}-seed0"))
     runs = [(setting, world, run_dir(setting, world), ["--env", "crafter", "--world-seed", str(world), *args.extra])
             for world in args.worlds for setting in args.settings]
-    run_settings(runs, args.jobs, summarise, lambda results: write(results, args),
-                 lambda r: f"{r['setting']} world {r['world']}: plan BLEU-4 {r['final']['plan_bleu4']:.2f} (constant "
-                           f"{r['final']['constant_bleu4']:.2f}), return {r['final']['return']:.2f} (random "
-                           f"{r['final']['random_return']:.2f})")
+    dirs = {(setting, world): d for setting, world, d, _ in runs}
+    run_settings(runs, args.jobs, lambda setting, world, run: summarise(setting, world, run, dirs[setting, world]),
+                 lambda results: write(results, args),
+                 lambda r: f"{r['setting']} world {r['world']}: plan BLEU-4 {r['final']['plan_bleu4']:.2f} (best "
+                           f"constant {r['final']['constant_bleu4']:.2f}, skill {r['final']['skill']:.2f}), return "
+                           f"{r['final']['return']:.2f} (random {r['final']['random_return']:.2f})")
     print(open(os.path.join(OUT, f"{args.name}.md")).read())
 
 
 def write(results, args):
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    json.dump({"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra,
-               "peak_memory_mb_per_run": round(peak_mb), "results": results},
+    json.dump({"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra, "results": results},
               open(os.path.join(OUT, f"{args.name}.json"), "w"), indent=2)
     plot_settings(results, [("plan_bleu4", "plan-translation BLEU-4", (0, 1), "constant_bleu4"),
-                            ("return", "evaluation return", None, "random_return")],
-                  os.path.join(OUT, f"{args.name}.png"))
+                            ("return", "evaluation return", None, None)], os.path.join(OUT, f"{args.name}.png"))
     lines = [f"# Research questions 1 and 3 on Crafter ({machine()})", "",
-             "Final evaluation of each run: 15 episodes of 16-state plans (the paper's), each translated before "
-             "it is executed open-loop, BLEU-4 against the narration of its execution; the constant sentence is "
-             "the most frequent narration, scored on the same narrations; posterior: consecutive 16-step windows "
-             f"of the evaluation episodes. Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`.",
-             "", "| setting | world | plan BLEU-4 | constant sentence | exact match | posterior BLEU-4 | eval return "
-             "(random) | achievements per episode (random) | unlocked | training time |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in results:
-        f = r["final"]
-        lines.append(f"| {r['setting']} | {r['world']} | {f['plan_bleu4']:.3f} | {f['constant_bleu4']:.3f} | "
-                     f"{100 * f['exact_match']:.0f}% | {f['posterior_bleu4']:.3f} | {f['return']:.2f} "
-                     f"({f['random_return']:.2f}) | {f['achievements']:.1f} ({f['random_achievements']:.1f}) | "
-                     f"{', '.join(f['unlocked']) or '-'} | {r['train_s'] / 60:.0f} min |")
+             "Final evaluation of each run: 15 episodes of 16-state plans (the paper's), each imagined with the greedy "
+             "actor and the prior's mode, translated, then executed open-loop and scored by BLEU-4 against the "
+             "narration of its execution. Best constant: the one sentence that scores best on the same narrations, "
+             "and the share of plans it narrates exactly; skill: (plan - constant) / (1 - constant); ceiling: each "
+             "plan re-executed 8 times with crafter's generator reseeded, the BLEU medoid of those scored against the "
+             "real narration (an estimate of the best any translator could do, not a bound); posterior windows: the "
+             "translations of what the model saw of each executed plan. Random: a uniform-random policy, 15 episodes "
+             f"in the same world. Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`."]
+    for world in sorted({r["world"] for r in results}):
+        lines += ["", f"World {world}:", "", "| setting | " + " | ".join(c for c, _, _ in COLUMNS)
+                  + " | unlocked | training time | peak memory |", "|---" * (len(COLUMNS) + 4) + "|"]
+        for r in [r for r in results if r["world"] == world]:
+            f = r["final"]
+            lines.append(f"| {r['setting']} | " + " | ".join(fmt.format(f[k]) for _, k, fmt in COLUMNS)
+                         + f" | {', '.join(f['unlocked']) or '-'} | {r['train_s'] / 60:.0f} min | {r['peak_mb']} MB |")
+    lines += ["", "Mean ± std over worlds:", "", "| setting | worlds | " + " | ".join(c for c, _, _ in COLUMNS) + " |",
+              "|---" * (len(COLUMNS) + 2) + "|"]
     for setting in SETTINGS:
         runs = [r["final"] for r in results if r["setting"] == setting]
         if runs:
-            cells = [mean_std([f[k] for f in runs]) for k in FINAL]
-            (b, bs), (c, cs), (e, es), (p, ps), (ret, rs), (a, as_), (rr, _), (ra, _) = cells
-            lines.append(f"| **{setting}, mean ± std** | {len(runs)} worlds | {b:.3f} ± {bs:.3f} | "
-                         f"{c:.3f} ± {cs:.3f} | {100 * e:.0f}% | {p:.3f} ± {ps:.3f} | {ret:.2f} ± {rs:.2f} "
-                         f"({rr:.2f}) | {a:.1f} ± {as_:.1f} ({ra:.1f}) | | |")
-    lines += ["", f"- peak memory of a run this benchmark started: {round(peak_mb)} MB (a finished run is reused: "
-              "then only its report is redone)", "", f"![curves]({args.name}.png)"]
+            cells = [mean_std([f[k] for f in runs]) for _, k, _ in COLUMNS]
+            lines.append(f"| {setting} | {len(runs)} | " + " | ".join(
+                f"{fmt.format(m)} ± {fmt.format(sd)}" for (_, _, fmt), (m, sd) in zip(COLUMNS, cells)) + " |")
+    first = results[0]
+    gap = first["final"]["shortfall"]
+    lines += ["", f"Where the plans' shortfall from 1 lies ({first['setting']}, world {first['world']}, its final "
+              f"evaluation): reading the posterior {gap['reading']:.2f} (1 - posterior windows: the translator and the "
+              f"latents, the outcome seen), imagination {gap['imagination']:.2f} (posterior windows - plans), of which "
+              f"chance, what no prediction could know, is about {gap['chance']:.2f} (1 - ceiling).", "",
+              f"![curves]({args.name}.png)"]
     open(os.path.join(OUT, f"{args.name}.md"), "w").write("\n".join(lines) + "\n")
 
 

@@ -62,7 +62,8 @@ def executed_steps_bleu(wm_path, goal, out_dir):
     wm.eval().requires_grad_(False)
     actor = S.Actor(wm.feat_size, wm.actions, cfg.hidden)
     actor.load_state_dict(torch.load(os.path.join(out_dir, "policy.pt"), weights_only=False)["actor"])
-    goal_ids, goal_obj = torch.tensor(wm.vocab.encode(goal)[1:-1]), narrators.parse_babyai_goal(goal)
+    goal_obj = narrators.parse_babyai_goal(goal)
+    goal_ids = S.goal_word_ids(wm.vocab, goal_obj, cfg.device)
     imagined = []
 
     def plan_lengths(wm, feats):  # the evaluator's own end of a plan, keeping each plan's latents
