@@ -365,9 +365,11 @@ def test_a_sequence_is_entailed_by_its_clauses_in_order_with_visits_between():
 
 
 def test_first_hit_reward_of_a_sequence_lands_where_its_last_clause_is_first_said():
-    class Says:  # prefix length -> sentence: the key from 2 latents on, then the ball from 4 on
+    def words(n):  # prefix length -> sentence: the key from 2 latents on, then the ball from 4 on
+        return "i will move around" + " and go to the red key" * (n >= 2) + " then go to the blue ball" * (n >= 4)
+
+    class Says:
         def greedy(self, feats, lengths, goal=None):
-            words = lambda n: "i will move around" + " and go to the red key" * (n >= 2) + " then go to the blue ball" * (n >= 4)  # noqa: E731,E501
             seqs = [[BABYAI_VOCAB.encode(words(int(n)))[1:] for n in row] for row in lengths.view(len(feats), -1)]
             out = torch.full((len(seqs), len(seqs[0]), 20), PAD)
             for r, row in enumerate(seqs):

@@ -10,6 +10,9 @@ Then times one batched greedy decode of the 64 x 31 prefixes of imagined plans.
 Writes benchmark/results/language_goals.{json,md,png}. Run from the repository root after
 benchmark/world_model.py (whose run trained the shared world model), about 40 minutes on 2 CPU cores:
     python benchmark/language_goals.py [--world-model runs/benchmark-babyai/world_model.pt]
+Sequences of goals, beyond the paper (minigrid's BeforeInstr judges their real success), go to their own files,
+benchmark/results/language_goals-sequences.*:
+    python benchmark/language_goals.py --sequences [--world-model ...]
 """
 
 import argparse
@@ -33,6 +36,9 @@ import somniloquy as S  # noqa: E402
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 GOALS = ["go to the red key", "go to the blue ball", "go to the green ball", "go to the purple box"]
 METHODS = ["translation", "naive", "extrinsic"]
+SEQUENCES = ["go to the red key then go to the blue ball", "go to the green ball then go to the purple box",
+             "go to the purple box then go to the red key",
+             "go to the red key then go to the blue ball then go to the green ball"]  # of the paper's four objects
 
 
 def run_policy(wm_path, goal, method):
@@ -101,16 +107,17 @@ def decode_time(wm_path, repeats=5):
             "tokens_decoded": int(ids.shape[-1])}
 
 
-def plot(results, path):
+def plot(results, goals, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(GOALS), figsize=(4 * len(GOALS), 3.2), sharey=True)
-    for ax, goal in zip(axes, GOALS):
+    fig, axes = plt.subplots(1, len(goals), figsize=(4 * len(goals), 3.2), sharey=True)
+    for ax, goal in zip(axes, goals):
         for r in (r for r in results if r["goal"] == goal):
             line, = ax.plot(np.arange(1, len(r["modelled"]) + 1), r["modelled"], label=f"{r['method']} (model)")
             ax.plot(*zip(*[(u, s / 10) for u, s in r["real"]]), "o", ms=3, color=line.get_color(), alpha=0.6)
-        ax.set_title(goal), ax.set_xlabel("policy update"), ax.set_ylim(-0.05, 1.05)
+        ax.set_title(goal.replace(" then ", ",\nthen "), fontsize=9), ax.set_xlabel("policy update")
+        ax.set_ylim(-0.05, 1.05)
     axes[0].set_ylabel("success (line: modelled, dots: real)")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
@@ -121,13 +128,16 @@ def plot(results, path):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--world-model", default=os.path.join("runs", "benchmark-babyai", "world_model.pt"))
+    parser.add_argument("--sequences", action="store_true", help="the goal sequences of SEQUENCES, not the paper's "
+                        "four single goals")
     args = parser.parse_args()
+    goals, name = (SEQUENCES, "language_goals-sequences") if args.sequences else (GOALS, "language_goals")
     if not os.path.isfile(args.world_model):
         parser.error(f"{args.world_model} not found: run benchmark/world_model.py first")
     os.makedirs(OUT, exist_ok=True)
     machine = online_runs.machine()
     results = []
-    for goal in GOALS:
+    for goal in goals:
         for method in METHODS:
             results.append(run_policy(args.world_model, goal, method))
             r = results[-1]
@@ -135,18 +145,19 @@ def main():
                   f"plan BLEU-4 {r['plan_bleu4']}, {r['wall_s']} s", flush=True)
     peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     speed = decode_time(args.world_model)
-    blue = next(r for r in results if r["goal"] == "go to the blue ball" and r["method"] == "translation")
+    first = next(r for r in results if r["method"] == "translation")
     summary = {"machine": machine, "world_model": args.world_model, "peak_memory_mb_per_run": round(peak_mb),
-               "decode": speed, "policy_updates_per_s_translation": round(500 / blue["wall_s"], 2),
+               "decode": speed, "policy_updates_per_s_translation": round(500 / first["wall_s"], 2),
                "results": results}
-    json.dump(summary, open(os.path.join(OUT, "language_goals.json"), "w"), indent=2)
-    plot(results, os.path.join(OUT, "language_goals.png"))
+    json.dump(summary, open(os.path.join(OUT, f"{name}.json"), "w"), indent=2)
+    plot(results, goals, os.path.join(OUT, f"{name}.png"))
     lines = [f"# Research question 4 on BabyAI GoToLocal, layout 100 ({machine})", "",
              "Real success after 500 policy updates (10 real episodes, step limit 31), the first update with "
              "10/10, plan-translation BLEU-4 of the trained policy (translation of the plan up to the model's "
              "predicted end vs narration of its execution; and the stricter score of the translation of only "
              "the steps executed before the mission ended), and the wall time of the command "
              "(500 policy updates + evaluations, world model reused).", "",
+             "A sequence's real success is minigrid's own verifier (BeforeInstr of its GoToInstr clauses).", "",
              "| goal | reward | real success | first 10/10 at update | plan BLEU-4 | BLEU-4, executed steps only "
              "| wall time |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
@@ -154,8 +165,8 @@ def main():
                      f"| {r['plan_bleu4']:.2f} | {r['plan_bleu4_executed']:.2f} | {r['wall_s']:.0f} s |")
     lines += ["", f"- one batched greedy decode of {speed['prefixes']} prefixes (64 plans x 31, a fresh policy's "
               f"plans, {speed['tokens_decoded']} decoding steps): {speed['decode_s_median']} s",
-              f"- peak memory of a policy run: {round(peak_mb)} MB", "", "![curves](language_goals.png)"]
-    open(os.path.join(OUT, "language_goals.md"), "w").write("\n".join(lines) + "\n")
+              f"- peak memory of a policy run: {round(peak_mb)} MB", "", f"![curves]({name}.png)"]
+    open(os.path.join(OUT, f"{name}.md"), "w").write("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
