@@ -1776,7 +1776,7 @@ def check_goal(cfg: Config, spec: EnvSpec):
         twice = next(c for c in clauses if clauses.count(c) > 1)
         problem = f"--goal says {twice!r} twice; the narrator names each object once, so a sequence visits each once"
     else:
-        return goal, None
+        return " then ".join(clauses), None
     return None, f"error: {problem}; this layout offers: {', '.join(offered)}"
 
 def interrupted(signum, frame):
