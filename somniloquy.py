@@ -732,8 +732,11 @@ class Translator(nn.Module):
             tokens = self.head(self.dec_norm(x)).float().argmax(-1).masked_fill(done, self.pad)  # (r, P)
             out[rows, :, n] = tokens
             done = done | (tokens == self.eos)
-            if goal is not None:
-                said = entails(out[rows, :, :n + 1].flatten(0, 1), goal).view(len(rows), -1)  # (r, P) by now
+            if goal is not None and n + 1 >= len(goal[-1]):
+                said = (out[rows, :, n + 1 - len(goal[-1]):n + 1] == goal[-1]).all(-1)  # (r, P) the last clause now
+                if len(goal) > 1 and bool(said.any()):  # ... after the others, in order
+                    where = said.nonzero(as_tuple=True)
+                    said[where] = entails(out[rows, :, :n + 1][where], goal)
                 done = done | (torch.cummax(said.long(), 1).values > 0)  # ... and every longer prefix
             going = ~done.all(1)  # (r,) rows with a sentence still being written
             if not bool(going.any()):

@@ -841,7 +841,7 @@ def test_goal_the_narrator_cannot_say_is_refused_at_once(tmp_path, goal):
     assert not os.path.exists(tmp_path / "run")
 
 
-@pytest.mark.parametrize("clauses", [[(2, 4)], [(1, 2), (3, 5)]])
+@pytest.mark.parametrize("clauses", [[(2, 4)], [(1, 2), (3, 5)], [(3, 5), (1, 2)]])
 def test_reward_decoding_with_a_goal_gives_the_same_first_hits(clauses):
     torch.manual_seed(0)
     wm, cfg = tiny_world_model()
