@@ -276,7 +276,7 @@ class _OrderedCrafter(crafter.Env):
 
 
 class Crafter(gym.Env):
-    """Crafter with one world per run (``world_seed``), deterministic dynamics and ~1 ms resets.
+    """Crafter with one world per run (``world_seed``), dynamics that repeat given the reset seed, ~1 ms resets.
 
     - Every reset restores the world of ``world_seed`` as generated (``reset(seed=...)`` never changes it, as
       BabyAI's layout seed): world generation (~0.8 s) runs once, later resets copy a snapshot of it.

@@ -160,7 +160,7 @@ def read_teleports(sentence: str):
 #   tree turns the agent without moving it) is said as the way it then faces.
 # - Words decided by chance the agent cannot see are left out: a cow coming next to it (cows wander at
 #   random) and collecting a sapling (found with probability 0.1 per try). Zombies are said: they come for
-#   the agent. benchmark/crafter_ceiling.py measures what each clause costs the best possible translator.
+#   the agent. benchmark/crafter_ceiling.py measures how much of a narration chance leaves unforeseeable.
 # - Only what changes is said, no list of the materials in view and no block of vitals, so that one constant
 #   sentence scores low BLEU against narrations of play and a good score means something.
 # ---------------------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""This code's update beside an earlier commit's, timed one after the other on one machine (issue 13).
+"""This code's update beside an earlier commit's, timed one after the other on one machine.
 
 The earlier commit is checked out in a temporary git worktree; each side runs in its own process, imports its own
 ``somniloquy.py``, builds its own run (the same configuration and prefill, from the same seed) and times
@@ -63,7 +63,7 @@ def spread(times):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--base", default="dafd7ac", help="the earlier commit (default: main before issue 13's work)")
+    parser.add_argument("--base", default="dafd7ac", help="the earlier commit (default: main before the update was sped up)")
     parser.add_argument("--envs", nargs="+", default=["teleport", "babyai"], choices=["teleport", "babyai"])
     parser.add_argument("--repeats", type=int, default=13, help="timed updates per side and round")
     parser.add_argument("--rounds", type=int, default=2)

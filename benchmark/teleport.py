@@ -133,7 +133,7 @@ def combine(args):
 
 
 def how_run(s):
-    """A benchmark's provenance s in a few words (benchmarks before session 22 did not record threads)."""
+    """A benchmark's provenance s in a few words (older result files did not record threads)."""
     threads = f", {s['threads_per_run'] or 'all'} CPU thread(s) each" if "threads_per_run" in s else ""
     return f"{s['jobs']} at a time{threads}, flags `{' '.join(s['extra_flags']) or 'defaults'}`"
 

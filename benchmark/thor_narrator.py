@@ -1,4 +1,4 @@
-"""The AI2THOR narrator on random play WITHOUT the simulator: how informative its sentences are (issue 12).
+"""The AI2THOR narrator on random play WITHOUT the simulator: how informative its sentences are.
 
 No AI2THOR build can be downloaded on this project's machines, so this runs envs.Thor against the tests'
 ScriptedThorController: a scripted stand-in for ai2thor's Controller, NOT the simulator (FloorPlan10's real

@@ -1,4 +1,4 @@
-"""Where an update spends its time (issue 13): world model + translator, then the actor-critic; and Algorithm 2's
+"""Where an update spends its time: world model + translator, then the actor-critic; and Algorithm 2's
 policy update inside a frozen BabyAI world model.
 
 For each environment's default configuration, after a prefill of uniform-random steps (BabyAI: 5,000 steps of

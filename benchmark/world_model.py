@@ -8,8 +8,8 @@ Measures, on this machine:
      configuration: deter 256, hidden 128, 32 x 48 latents, translator d_model 256 / 2 heads / 2+2 layers /
      feed-forward 256 / up to 200 tokens, on a 10x10x3 symbolic grid: median and spread of 25 timed updates after 3
      of warm-up. Beside it, as context and not measured by this script, the authors' own code at that configuration
-     (AUTHORS below: timed on this project's development machine, a 2-core Intel Xeon model 167, when issue 13 was
-     filed); a ratio is only side by side in benchmark/update_speed.py (Crafter).
+     (AUTHORS below: timed on this project's development machine, a 2-core Intel Xeon model 167, before
+     this project's speed work); a ratio is only side by side in benchmark/update_speed.py (Crafter).
 
   4. with --layouts L ...: 2 in each of those layouts (``--layout-seed L``), its exact match by window length, the
      windows it missed, then the layout's first goal with the world model reused (real success, wall time).
@@ -42,7 +42,7 @@ import online_runs  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 AUTHORS = {"median_s": 1.98, "range_s": (1.83, 2.22),
-           "source": "issue 13: their code at this configuration, three runs of 25 timed updates on the development "
+           "source": "their code at this configuration, three runs of 25 timed updates on the development "
                      "machine (2-core Intel Xeon model 167), not rerun here"}
 
 
