@@ -477,6 +477,34 @@ def test_prefix_decoding_equals_decoding_each_prefix_alone():
             assert (together[r, p, len(alone):] == PAD).all()
 
 
+class ChancyEnd(torch.nn.Module):
+    """Wraps a translator's output layer: EOS whenever a hash of the sentence's state says so, so that sentences end
+    after different numbers of words, each as it would alone."""
+
+    def __init__(self, head):
+        super().__init__()
+        self.head = head
+
+    def forward(self, x):  # x (..., d)
+        logits = self.head(x)
+        logits[..., EOS] = 100 * ((1e3 * x[..., 0]).sin() - 0.8)
+        return logits
+
+
+def test_sentences_leave_the_batch_as_they_end_and_the_rest_decode_as_alone():
+    torch.manual_seed(0)
+    translator = tiny_translator(max_tokens=16).eval()
+    translator.head = ChancyEnd(translator.head)
+    plans, lengths = torch.randn(6, 8, 10), torch.randint(1, 9, (6, 4))  # (R, P): 24 sentences
+    together = translator.greedy(plans, lengths)  # (R, P, n)
+    assert len(set((together != PAD).sum(-1).flatten().tolist())) >= 6  # the batch shrank several times
+    for r in range(6):
+        for p in range(4):
+            alone = translator.greedy(plans[r:r + 1], lengths[r, p:p + 1])[0]
+            assert together[r, p, :len(alone)].tolist() == alone.tolist()
+            assert (together[r, p, len(alone):] == PAD).all()
+
+
 def test_kv_cache_decoding_matches_full_recompute():
     torch.manual_seed(0)
     translator = tiny_translator(max_tokens=8).eval()
@@ -841,15 +869,19 @@ def test_goal_the_narrator_cannot_say_is_refused_at_once(tmp_path, goal):
     assert not os.path.exists(tmp_path / "run")
 
 
-@pytest.mark.parametrize("clauses", [[(2, 4)], [(1, 2), (3, 5)], [(3, 5), (1, 2)]])
-def test_reward_decoding_with_a_goal_gives_the_same_first_hits(clauses):
+@pytest.mark.parametrize("clauses,chancy", [([(2, 4)], False), ([(1, 2), (3, 5)], False), ([(3, 5), (1, 2)], False),
+                                            ([(1, 2), (3, 5)], True)])
+def test_reward_decoding_with_a_goal_gives_the_same_first_hits(clauses, chancy):
     torch.manual_seed(0)
     wm, cfg = tiny_world_model()
     wm.eval()
+    if chancy:  # sentences of many lengths: the batch shrinks before the goal is said
+        wm.translator.head = ChancyEnd(wm.translator.head)
     feats = torch.randn(8, 7, wm.translator.embed_latent.in_features)
     lengths = torch.arange(2, 8).expand(8, 6)
     full = wm.translator.greedy(feats, lengths)  # (8, 6, n)
-    vocab_goal = [full[0, 3, a:b] for a, b in clauses]  # whatever words the untrained translator says: a stand-in goal
+    said = full[0, 3] if not chancy else full.flatten(0, 1)[(full != PAD).sum(-1).flatten().argmax()]  # the longest
+    vocab_goal = [said[a:b] for a, b in clauses]  # whatever words the untrained translator says: a stand-in goal
     hits_full = S.entails(full.flatten(0, 1), vocab_goal).view(8, 6)
     short = wm.translator.greedy(feats, lengths, goal=vocab_goal)
     hits_short = S.entails(short.flatten(0, 1), vocab_goal).view(8, 6)
@@ -858,6 +890,11 @@ def test_reward_decoding_with_a_goal_gives_the_same_first_hits(clauses):
     for a, b in zip(first(hits_full), first(hits_short)):
         assert torch.equal(a, b)
     assert short.shape[-1] <= full.shape[-1]
+    for r in torch.nonzero(hits_full.any(1)).flatten().tolist():  # the early stop: words the reward never reads
+        p = int(hits_full[r].float().argmax())  # the plan's first prefix that entails the goal
+        k = next(k for k in range(1, full.shape[-1] + 1) if S.entails(full[r, p, None, :k], vocab_goal))
+        assert torch.equal(short[r, p, :k], full[r, p, :k])  # the words up to the goal's last ...
+        assert (short[r, p:, k:] == PAD).all()  # ... and none after, nor after that step in its longer prefixes
     hits = S.translation_reward(wm, feats, vocab_goal, block=2)  # plans leave the batch at their first hit
     for a, b in zip(first(hits_full), hits):
         assert torch.equal(a, b)
