@@ -618,26 +618,25 @@ class TransformerLayer(nn.Module):
         return x + self.drop(self.ff(x))
 
     def decode_step(self, x, cache, n, memory_kv, memory_mask):
-        """Greedy step n for s sentences at once: x (s, d) is each sentence's newest token.
+        """Greedy step n for R x P sentences at once: x (R, P, d) is each sentence's newest token.
 
         Self-attention has a single query per sentence and reads the keys/values of tokens 0..n from
-        ``cache`` (preallocated token-major (N, s, nh, d/nh) buffers, so writing step n is one contiguous
+        ``cache`` (preallocated token-major (N, R, P, nh, d/nh) buffers, so writing step n is one contiguous
         block); with one query, a broadcast product beats both a fused attention kernel and thousands of tiny
-        matmuls. Cross-attention reads each sentence's own copy of its plan's keys/values (s, nh, M, d/nh), by two
-        batched matmuls: with one query, they also beat the fused kernel.
+        matmuls. All P sentences of row r share its memory, so cross-attention is one attention with P
+        queries per row.
         """
         attn, nh = self.self_attn, self.self_attn.heads
         y = self.norm1(x)
-        q = attn.q(y).unflatten(-1, (nh, -1))  # (s, nh, d/nh)
-        k, v = attn.kv(y).unflatten(-1, (2, nh, -1)).unbind(-3)  # 2 x (s, nh, d/nh)
+        q = attn.q(y).unflatten(-1, (nh, -1))  # (R, P, nh, d/nh)
+        k, v = attn.kv(y).unflatten(-1, (2, nh, -1)).unbind(-3)  # 2 x (R, P, nh, d/nh)
         cache["k"][n], cache["v"][n] = k, v
-        keys, values = cache["k"][:n + 1], cache["v"][:n + 1]  # (n+1, s, nh, d/nh)
-        weights = ((q * keys).sum(-1, keepdim=True) / math.sqrt(q.shape[-1])).softmax(0)  # (n+1, s, nh, 1)
-        x = x + attn.out((weights * values).sum(0).flatten(-2))  # (s, d)
-        q = self.cross_attn.q(self.norm2(x)).unflatten(-1, (nh, 1, -1))  # (s, nh, 1, d/nh)
-        keys, values = memory_kv  # (s, nh, M, d/nh) each
-        scores = (q @ keys.transpose(-1, -2) / math.sqrt(q.shape[-1])).masked_fill(~memory_mask, -math.inf)
-        x = x + self.cross_attn.out((scores.softmax(-1) @ values).flatten(1))  # (s, nh, 1, M) -> (s, d)
+        keys, values = cache["k"][:n + 1], cache["v"][:n + 1]  # (n+1, R, P, nh, d/nh)
+        weights = ((q * keys).sum(-1, keepdim=True) / math.sqrt(q.shape[-1])).softmax(0)  # (n+1, R, P, nh, 1)
+        x = x + attn.out((weights * values).sum(0).flatten(-2))  # (R, P, d)
+        q = self.cross_attn.q(self.norm2(x)).unflatten(-1, (nh, -1)).transpose(1, 2)  # (R, nh, P, d/nh)
+        y = F.scaled_dot_product_attention(q, *memory_kv, attn_mask=memory_mask)  # (R, nh, P, d/nh)
+        x = x + self.cross_attn.out(y.transpose(1, 2).flatten(-2))  # (R, P, d)
         return x + self.ff(x)
 
 class Translator(nn.Module):
@@ -705,7 +704,7 @@ class Translator(nn.Module):
 
     @torch.no_grad()
     def greedy(self, feats, lengths, goal=None):
-        """Batched greedy decoding with a key/value cache; a sentence leaves the batch soon after it has ended.
+        """Batched greedy decoding with a key/value cache; stops as soon as every sentence has ended.
 
         feats (R, M, F) are encoded once. lengths (R,): one sentence per row, translating its first
         lengths[r] latents; or (R, P): P sentences per row, e.g. all prefixes of a plan, which then share one
@@ -717,44 +716,39 @@ class Translator(nn.Module):
         """
         R, M, _ = feats.shape
         grid, device = lengths.view(R, -1), feats.device  # (R, P)
-        P = grid.shape[1]
-        # Sentences are decoded flat, R*P of them, each with its own copy of its plan's cross-attention keys/values,
-        # so that finished sentences can leave the batch: their lengths differ by a factor of 3 or more.
-        memory_kv = [[kv.repeat_interleave(P, 0) for kv in layer] for layer in self.memory_kv(self.encode(feats))]
-        mask = (torch.arange(M, device=device) < grid.reshape(-1, 1)).view(R * P, 1, 1, M)  # (R*P, 1, 1, M)
-        live = torch.arange(R * P, device=device)  # (s,) the sentences still being written, row-major (r, p)
-        first_entailing = torch.full((R,), P, device=device)  # (R,) the shortest prefix of each plan said the goal
-        tokens = torch.full((R * P,), self.bos, dtype=torch.long, device=device)  # (s,)
-        done = torch.zeros(R * P, dtype=torch.bool, device=device)  # (s,)
+        memory_kv = self.memory_kv(self.encode(feats))  # per layer 2 x (R, nh, M, d/nh)
+        mask = self.memory_mask(lengths, M)  # (R, 1, P, M)
+        tokens = torch.full(grid.shape, self.bos, dtype=torch.long, device=device)  # (R, P)
+        done = torch.zeros(grid.shape, dtype=torch.bool, device=device)
         nh, d = self.decoder[0].self_attn.heads, self.embed_token.embedding_dim
-        buffer = (self.max_tokens - 1, R * P, nh, d // nh)  # (N, s, nh, d/nh)
+        buffer = (self.max_tokens - 1, *grid.shape, nh, d // nh)  # (N, R, P, nh, d/nh)
         caches = [{"k": feats.new_empty(buffer), "v": feats.new_empty(buffer)} for _ in self.decoder]
-        out = torch.full((R * P, self.max_tokens - 1), self.pad, dtype=torch.long, device=device)  # (R*P, N)
+        out = torch.full((*grid.shape, self.max_tokens - 1), self.pad, dtype=torch.long, device=device)
+        rows = torch.arange(R, device=device)  # rows still being decoded
         for n in range(self.max_tokens - 1):
-            x = self.embed_token(tokens) + self.token_pos[n]  # (s, d)
+            x = self.embed_token(tokens) + self.token_pos[n]  # (r, P, d)
             for layer, kv, cache in zip(self.decoder, memory_kv, caches):
                 x = layer.decode_step(x, cache, n, kv, mask)
-            tokens = self.head(self.dec_norm(x)).float().argmax(-1).masked_fill(done, self.pad)  # (s,)
-            out[live, n] = tokens
+            tokens = self.head(self.dec_norm(x)).float().argmax(-1).masked_fill(done, self.pad)  # (r, P)
+            out[rows, :, n] = tokens
             done = done | (tokens == self.eos)
             if goal is not None and n + 1 >= len(goal[-1]):
-                said = (out[live, n + 1 - len(goal[-1]):n + 1] == goal[-1]).all(-1)  # (s,) the last clause now
+                said = (out[rows, :, n + 1 - len(goal[-1]):n + 1] == goal[-1]).all(-1)  # (r, P) the last clause now
                 if len(goal) > 1 and bool(said.any()):  # ... after the others, in order
-                    at = said.nonzero().squeeze(1)
-                    said[at] = entails(out[live[at], :n + 1], goal)
-                first_entailing.scatter_reduce_(0, live[said] // P, live[said] % P, "amin")
-                done = done | (live % P >= first_entailing[live // P])  # ... and every longer prefix of its plan
-            going = ~done
+                    where = said.nonzero(as_tuple=True)
+                    said[where] = entails(out[rows, :, :n + 1][where], goal)
+                done = done | (torch.cummax(said.long(), 1).values > 0)  # ... and every longer prefix
+            going = ~done.all(1)  # (r,) rows with a sentence still being written
             if not bool(going.any()):
                 break
-            if int(going.sum()) < 0.75 * len(live):  # drop finished sentences, now and then: copying costs too
-                live, tokens, done, mask = live[going], tokens[going], done[going], mask[going]
-                memory_kv = [[kv[going] for kv in layer] for layer in memory_kv]
+            if int(going.sum()) < 0.75 * len(rows):  # drop finished rows, now and then: copying costs too
+                rows, tokens, done, mask = rows[going], tokens[going], done[going], mask[going]
+                memory_kv = [(k[going], v[going]) for k, v in memory_kv]
                 for cache in caches:  # only the n+1 tokens written so far are worth copying
                     for key, full in cache.items():
-                        cache[key] = full.new_empty((len(full), len(live), *full.shape[2:]))
+                        cache[key] = full.new_empty((len(full), int(going.sum()), *full.shape[2:]))
                         cache[key][:n + 1] = full[:n + 1, going]
-        out = out.view(R, P, -1)[..., :n + 1]  # (R, P, n)
+        out = out[..., :n + 1]  # (R, P, n)
         return out.squeeze(1) if lengths.dim() == 1 else out
 
 
@@ -1528,6 +1522,7 @@ ENVS = {
                     figure="plan_bleu.png", plot=plot_plan_translation, headline="plan_bleu4"),
 }
 RESUME = "resume.pt"  # the training state a killed run goes on from, removed when the run finishes
+REPLAY = "replay.npz"  # a BabyAI world model's replay, beside it: the extrinsic baseline's reward head learns from it
 
 def run_files(spec: EnvSpec):
     """The files of a run directory (final checkpoint, metric lines, figure) and the settings it must match."""
@@ -1561,7 +1556,7 @@ class Run:
                 self.replay.add_episode(ep)
             self.step, self.updates, self.returns, self.explore_s, self.train_s = steps, 0, [], time.time() - t0, 0.0
             if not spec.online:
-                save_atomic(self.replay.flat, os.path.join(run_dir, "replay.npz"))  # for the extrinsic baseline
+                save_atomic(self.replay.flat, os.path.join(run_dir, REPLAY))
         else:
             self.restore(state)
         self.belief, self.episode = PosteriorFilter(self.wm), None
@@ -1693,7 +1688,7 @@ def goal_reward(cfg: Config, wm, goal_obj, wm_path, rng):
     """The reward function (wm, feats, goal_ids) -> reward, cont that ``--reward`` names."""
     if cfg.reward != "extrinsic":
         return {"translation": translation_reward, "naive": naive_reward}[cfg.reward]
-    replay_path = os.path.join(os.path.dirname(wm_path), "replay.npz")
+    replay_path = os.path.join(os.path.dirname(wm_path), REPLAY)
     head, rate = train_extrinsic_reward(wm, dict(np.load(replay_path)), goal_obj, cfg, rng)
     print(f"extrinsic reward head trained on {replay_path} (goal test true on {100 * rate:.2f}% of steps)")
     return functools.partial(extrinsic_reward, head)
@@ -1809,6 +1804,11 @@ def main(argv=None):
     try:
         files = run_files(spec)
         found, path = find_run(cfg, run_dir, files["checkpoint"], files["keys"])
+        replay = os.path.join(os.path.dirname(path or ""), REPLAY)
+        if found == "finished" and cfg.goal is not None and cfg.reward == "extrinsic" and not os.path.isfile(replay):
+            print(f"error: --reward extrinsic trains its reward head on the replay beside the world model, {replay}, "
+                  "which is missing", file=sys.stderr)
+            return 2
         if found == "finished":
             wm, ckpt, cfg = load_world_model(path, cfg, spec, adopt=bool(cfg.world_model), keys=files["keys"])
             print(f"reusing {'the trained run' if spec.online else 'the world model'} in {path}"

@@ -10,6 +10,7 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -491,13 +492,13 @@ class ChancyEnd(torch.nn.Module):
         return logits
 
 
-def test_sentences_leave_the_batch_as_they_end_and_the_rest_decode_as_alone():
+def test_sentences_of_many_lengths_decode_each_as_it_would_alone():
     torch.manual_seed(0)
     translator = tiny_translator(max_tokens=16).eval()
     translator.head = ChancyEnd(translator.head)
     plans, lengths = torch.randn(6, 8, 10), torch.randint(1, 9, (6, 4))  # (R, P): 24 sentences
     together = translator.greedy(plans, lengths)  # (R, P, n)
-    assert len(set((together != PAD).sum(-1).flatten().tolist())) >= 6  # the batch shrank several times
+    assert len(set((together != PAD).sum(-1).flatten().tolist())) >= 6  # finished rows leave the batch
     for r in range(6):
         for p in range(4):
             alone = translator.greedy(plans[r:r + 1], lengths[r, p:p + 1])[0]
@@ -718,6 +719,13 @@ def test_smoke_command_line_trains_saves_reuses_and_refuses(tmp_path):
     report = json.load(open(os.path.join(run_dir, "policy-go_to_the_red_key_then_go_to_the_blue_ball-extrinsic",
                                          "report.json")))
     assert report["goal"] == "go to the red key then go to the blue ball" and 0 <= report["real_success"] <= 2
+    alone = tmp_path / "alone"  # a world model copied without the replay its extrinsic baseline learns from
+    alone.mkdir()
+    shutil.copy(os.path.join(run_dir, "world_model.pt"), alone)
+    refused = run_main(*TINY_POLICY, "--goal", "go to the red key", "--reward", "extrinsic",
+                       "--world-model", str(alone / "world_model.pt"), cwd=tmp_path)
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr and "replay.npz" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1 and sorted(os.listdir(alone)) == ["world_model.pt"]
     before = sorted(os.listdir(run_dir))
     other = run_main(*TINY, "--deter", "48", "--run-dir", run_dir, cwd=tmp_path)
     assert other.returncode == 2 and "--deter 32" in other.stderr and "Traceback" not in other.stderr
@@ -875,7 +883,7 @@ def test_reward_decoding_with_a_goal_gives_the_same_first_hits(clauses, chancy):
     torch.manual_seed(0)
     wm, cfg = tiny_world_model()
     wm.eval()
-    if chancy:  # sentences of many lengths: the batch shrinks before the goal is said
+    if chancy:  # sentences of many lengths: finished rows leave the batch before the goal is said
         wm.translator.head = ChancyEnd(wm.translator.head)
     feats = torch.randn(8, 7, wm.translator.embed_latent.in_features)
     lengths = torch.arange(2, 8).expand(8, 6)
