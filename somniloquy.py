@@ -1804,8 +1804,8 @@ def main(argv=None):
     try:
         files = run_files(spec)
         found, path = find_run(cfg, run_dir, files["checkpoint"], files["keys"])
-        replay = os.path.join(os.path.dirname(path or ""), REPLAY)
-        if found == "finished" and cfg.goal is not None and cfg.reward == "extrinsic" and not os.path.isfile(replay):
+        replay = os.path.join(os.path.dirname(path), REPLAY) if found == "finished" else None
+        if replay and cfg.goal is not None and cfg.reward == "extrinsic" and not os.path.isfile(replay):
             print(f"error: --reward extrinsic trains its reward head on the replay beside the world model, {replay}, "
                   "which is missing", file=sys.stderr)
             return 2
