@@ -17,6 +17,8 @@ Writes benchmark/results/crafter.{json,md,png}. Run from the repository root:
 A trial of other settings names itself: --tag NAME puts its runs in runs/benchmark-crafter-NAME/ and its results
 in benchmark/results/crafter-NAME.*, e.g. python benchmark/crafter_plans.py --tag cnn16 --worlds 0 -- --cnn-depth 16
 (a finished run there is reused, not retrained).
+--combine TAG [TAG ...] trains nothing: it puts the results of finished benchmarks (crafter-TAG.json, e.g. one world and
+setting per session) into one table and plot, crafter-NAME.* with NAME from --tag; each row names its machine.
 """
 
 import argparse
@@ -24,7 +26,7 @@ import json
 import os
 
 from crafter_ceiling import analyse
-from online_runs import SETTINGS, machine, mean_std, parse_args, plot_settings, run_settings
+from online_runs import SETTINGS, combined, machine, mean_std, parse_args, plot_settings, run_settings
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 CURVE = ("plan_bleu4", "constant_bleu4", "constant_share", "exact_match", "return", "achievements")
@@ -42,7 +44,8 @@ def skill(plan, constant):
 def summarise(setting, world, run, run_dir):
     evals, final = run["evals"], analyse(run_dir, samples=8)
     last = evals[-1]
-    return {"setting": setting, "world": world, "wall_s": run["wall_s"], "train_s": run["timing"]["train_s"],
+    return {"setting": setting, "world": world, "machine": machine(), "wall_s": run["wall_s"],
+            "train_s": run["timing"]["train_s"],
             "peak_mb": run["peak_mb"],
             "final": {**{k: last[k] for k in (*CURVE, "unlocked", "constant", "plans_scored")},
                       "skill": skill(last["plan_bleu4"], last["constant_bleu4"]),
@@ -57,8 +60,19 @@ def main():
     parser.add_argument("--worlds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--tag", default="", help="a trial's name: its own run and result files")
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--combine", nargs="+", metavar="TAG", help="train nothing: one table and plot of the "
+                        "results in benchmark/results/crafter-TAG.json for each TAG")
     args = parse_args(parser, OUT)
     args.name = "crafter" + (f"-{args.tag}" if args.tag else "")
+    if args.combine:
+        sources = combined(parser, args, OUT, "crafter")
+        results = [{"machine": s["machine"], **r} for s in sources.values() for r in s["results"]]
+        described = "; ".join(f"`{name}` ({s['jobs']} at a time, flags `{' '.join(s['extra_flags']) or 'defaults'}`)"
+                              for name, s in sources.items())
+        write(results, args, {"combined_from": {name: {k: v for k, v in s.items() if k != "results"}
+                                                for name, s in sources.items()}}, f"Runs combined from {described}.")
+        print(open(os.path.join(OUT, f"{args.name}.md")).read())
+        return
     run_dir = lambda setting, world: (  # noqa: E731
         os.path.join("runs", f"benchmark-{args.name}", f"{setting.replace(' ', '-')}-world{world}") if args.tag
         else os.path.join("runs", f"crafter{'-detached' * (setting == 'detached')}-world{world}-seed0"))
@@ -66,19 +80,24 @@ def main():
             for world in args.worlds for setting in args.settings]
     dirs = {(setting, world): d for setting, world, d, _ in runs}
     run_settings(runs, args.jobs, lambda setting, world, run: summarise(setting, world, run, dirs[setting, world]),
-                 lambda results: write(results, args),
+                 lambda results: write(results, args, {"jobs": args.jobs, "extra_flags": args.extra},
+                                       f"Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`."),
                  lambda r: f"{r['setting']} world {r['world']}: plan BLEU-4 {r['final']['plan_bleu4']:.2f} (best "
                            f"constant {r['final']['constant_bleu4']:.2f}, skill {r['final']['skill']:.2f}), return "
                            f"{r['final']['return']:.2f} (random {r['final']['random_return']:.2f})")
     print(open(os.path.join(OUT, f"{args.name}.md")).read())
 
 
-def write(results, args):
-    json.dump({"machine": machine(), "jobs": args.jobs, "extra_flags": args.extra, "results": results},
-              open(os.path.join(OUT, f"{args.name}.json"), "w"), indent=2)
+def write(results, args, provenance, runs_line):
+    """crafter-NAME.{json,png,md}: a table per world, mean +- std per setting, the shortfall, curves; provenance and
+    runs_line say where the results come from, and each row names the machine it ran on."""
+    machines = sorted({r["machine"] for r in results})
+    where = machines[0] if len(machines) == 1 else "several machines, named in each row"
+    json.dump({"machine": where, **provenance, "results": results}, open(os.path.join(OUT, f"{args.name}.json"), "w"),
+              indent=2)
     plot_settings(results, [("plan_bleu4", "plan-translation BLEU-4", (0, 1), "constant_bleu4"),
                             ("return", "evaluation return", None, None)], os.path.join(OUT, f"{args.name}.png"))
-    lines = [f"# Research questions 1 and 3 on Crafter ({machine()})", "",
+    lines = [f"# Research questions 1 and 3 on Crafter ({where})", "",
              "Final evaluation of each run: 15 episodes of 16-state plans (the paper's), each imagined with the greedy "
              "actor and the prior's mode, translated, then executed open-loop and scored by BLEU-4 against the "
              "narration of its execution. Best constant: the one sentence that scores best on the same narrations, "
@@ -86,14 +105,15 @@ def write(results, args):
              "plan re-executed 8 times with crafter's generator reseeded, the BLEU medoid of those scored against the "
              "real narration (an estimate of the best any translator could do, not a bound); posterior windows: the "
              "translations of what the model saw of each executed plan. Random: a uniform-random policy, 15 episodes "
-             f"in the same world. Runs: {args.jobs} at a time; flags: `{' '.join(args.extra) or 'defaults'}`."]
+             f"in the same world. {runs_line}"]
     for world in sorted({r["world"] for r in results}):
         lines += ["", f"World {world}:", "", "| setting | " + " | ".join(c for c, _, _ in COLUMNS)
-                  + " | unlocked | training time | peak memory |", "|---" * (len(COLUMNS) + 4) + "|"]
+                  + " | unlocked | training time | peak memory | machine |", "|---" * (len(COLUMNS) + 5) + "|"]
         for r in [r for r in results if r["world"] == world]:
             f = r["final"]
             lines.append(f"| {r['setting']} | " + " | ".join(fmt.format(f[k]) for _, k, fmt in COLUMNS)
-                         + f" | {', '.join(f['unlocked']) or '-'} | {r['train_s'] / 60:.0f} min | {r['peak_mb']} MB |")
+                         + f" | {', '.join(f['unlocked']) or '-'} | {r['train_s'] / 60:.0f} min | {r['peak_mb']} MB | "
+                         f"{r['machine']} |")
     lines += ["", "Mean ± std over worlds:", "", "| setting | worlds | " + " | ".join(c for c, _, _ in COLUMNS) + " |",
               "|---" * (len(COLUMNS) + 2) + "|"]
     for setting in SETTINGS:

@@ -60,6 +60,19 @@ def parse_args(parser, out):
     return args
 
 
+def combined(parser, args, out, prefix):
+    """For --combine TAG ...: the finished benchmarks' result files out/PREFIX-TAG.json (runs made in other sessions
+    or on other machines) by name, refused at once where one is missing or where --tag would overwrite one."""
+    missing = [tag for tag in args.combine if not os.path.exists(os.path.join(out, f"{prefix}-{tag}.json"))]
+    if missing:
+        parser.error(f"--combine: no benchmark/results/{prefix}-TAG.json for {', '.join(missing)}")
+    if args.extra or getattr(args, "reuse", False):
+        parser.error("--combine trains nothing: it takes no --reuse and no flags for somniloquy.py")
+    if args.tag in args.combine:
+        parser.error(f"--combine: --tag {args.tag} would overwrite one of the results it combines")
+    return {f"{prefix}-{tag}.json": json.load(open(os.path.join(out, f"{prefix}-{tag}.json"))) for tag in args.combine}
+
+
 def run_settings(runs, jobs, summarise, write, describe):
     """The benchmark loop: runs (setting, key, run_dir, somniloquy.py args), ``jobs`` at a time; as each ends, its
     summary summarise(setting, key, run) is kept, described in a line and everything so far written (an interrupted

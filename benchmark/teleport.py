@@ -30,7 +30,7 @@ import time
 
 import torch
 
-from online_runs import SETTINGS, machine, mean_std, parse_args, plot_settings, run_settings
+from online_runs import SETTINGS, combined, machine, mean_std, parse_args, plot_settings, run_settings
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import somniloquy as S  # noqa: E402
@@ -89,14 +89,7 @@ def main():
     if args.evals < 0:
         parser.error("--evals must be 0 or more")
     if args.combine:
-        missing = [tag for tag in args.combine if not os.path.exists(os.path.join(OUT, f"teleport-{tag}.json"))]
-        if missing:
-            parser.error(f"--combine: no benchmark/results/teleport-TAG.json for {', '.join(missing)}")
-        if args.extra or args.reuse:
-            parser.error("--combine trains nothing: it takes no --reuse and no flags for somniloquy.py")
-        if args.tag in args.combine:
-            parser.error(f"--combine: --tag {args.tag} would overwrite one of the results it combines")
-        return combine(args)
+        return combine(args, combined(parser, args, OUT, "teleport"))
     runs = [(setting, seed, os.path.join("runs", f"benchmark-{args.name}", f"{setting.replace(' ', '-')}-seed{seed}"),
              ["--env", "teleport", "--seed", str(seed), *([] if args.reuse else ["--retrain"]), *args.extra])
             for seed in args.seeds for setting in args.settings]
@@ -117,10 +110,8 @@ def main():
     print(open(os.path.join(OUT, f"{args.name}.md")).read())
 
 
-def combine(args):
+def combine(args, sources):
     """One report of several finished benchmarks: their results side by side, each source's machine and flags named."""
-    sources = {f"teleport-{tag}.json": json.load(open(os.path.join(OUT, f"teleport-{tag}.json")))
-               for tag in args.combine}
     results = [r for s in sources.values() for r in s["results"]]
     peaks = [s["peak_memory_mb_per_run"] for s in sources.values() if s["peak_memory_mb_per_run"]]
     described = "; ".join(f"`{name}` ({s['machine']}, {how_run(s)})" for name, s in sources.items())
