@@ -435,9 +435,7 @@ class RSSM(nn.Module):
         the straight-through terms are skipped: they add zero."""
         probs = log_probs.softmax(-1)  # (..., S, K)
         onehot = torch.zeros_like(probs).scatter_(-1, categorical(probs, generator), 1.0)  # (..., S, K)
-        if not torch.is_grad_enabled():
-            return onehot.flatten(-2)
-        return (onehot + probs - probs.detach()).flatten(-2)
+        return (onehot + probs - probs.detach() if torch.is_grad_enabled() else onehot).flatten(-2)  # (..., S*K)
 
     def step(self, h, z, action):
         """One recurrent step: (B, D), (B, S*K), (B, A) one-hot -> h' (B, D)."""

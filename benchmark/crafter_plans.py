@@ -26,7 +26,8 @@ import json
 import os
 
 from crafter_ceiling import analyse
-from online_runs import SETTINGS, combined, machine, mean_std, parse_args, plot_settings, run_settings
+from online_runs import (SETTINGS, combined, machine, mean_std, parse_args, plot_settings, run_settings,
+                         settings_of)
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 CURVE = ("plan_bleu4", "constant_bleu4", "constant_share", "exact_match", "return", "achievements")
@@ -116,12 +117,11 @@ def write(results, args, provenance, runs_line):
                          f"{r['machine']} |")
     lines += ["", "Mean ± std over worlds:", "", "| setting | worlds | " + " | ".join(c for c, _, _ in COLUMNS) + " |",
               "|---" * (len(COLUMNS) + 2) + "|"]
-    for setting in SETTINGS:
+    for setting in settings_of(results):
         runs = [r["final"] for r in results if r["setting"] == setting]
-        if runs:
-            cells = [mean_std([f[k] for f in runs]) for _, k, _ in COLUMNS]
-            lines.append(f"| {setting} | {len(runs)} | " + " | ".join(
-                f"{fmt.format(m)} ± {fmt.format(sd)}" for (_, _, fmt), (m, sd) in zip(COLUMNS, cells)) + " |")
+        cells = [mean_std([f[k] for f in runs]) for _, k, _ in COLUMNS]
+        lines.append(f"| {setting} | {len(runs)} | " + " | ".join(
+            f"{fmt.format(m)} ± {fmt.format(sd)}" for (_, _, fmt), (m, sd) in zip(COLUMNS, cells)) + " |")
     first = results[0]
     gap = first["final"]["shortfall"]
     lines += ["", f"Where the plans' shortfall from 1 lies ({first['setting']}, world {first['world']}, its final "

@@ -70,7 +70,12 @@ def combined(parser, args, out, prefix):
         parser.error("--combine trains nothing: it takes no --reuse and no flags for somniloquy.py")
     if args.tag in args.combine:
         parser.error(f"--combine: --tag {args.tag} would overwrite one of the results it combines")
-    return {f"{prefix}-{tag}.json": json.load(open(os.path.join(out, f"{prefix}-{tag}.json"))) for tag in args.combine}
+    sources = {f"{prefix}-{tag}.json": json.load(open(os.path.join(out, f"{prefix}-{tag}.json"))) for tag in args.combine}
+    for source in sources.values():  # runs with other flags (e.g. --prior-components 4) are another setting, not seeds
+        flags = " ".join(source.get("extra_flags") or [])
+        for r in source["results"]:
+            r["setting"] += f", {flags}" if flags else ""
+    return sources
 
 
 def run_settings(runs, jobs, summarise, write, describe):
@@ -88,6 +93,11 @@ def run_settings(runs, jobs, summarise, write, describe):
     return results
 
 
+def settings_of(results):
+    """The settings of ``results`` in order of first appearance (research question 3's, or those of --combine)."""
+    return list(dict.fromkeys(r["setting"] for r in results))
+
+
 def mean_std(values):
     values = [v for v in values if v is not None]
     return (float(np.mean(values)), float(np.std(values))) if values else (float("nan"), float("nan"))
@@ -101,10 +111,8 @@ def plot_settings(results, panels, path):
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.5), squeeze=False)
     for ax, (key, label, ylim, reference) in zip(axes[0], panels):
-        for setting in SETTINGS:
+        for setting in settings_of(results):
             runs = [r for r in results if r["setting"] == setting]
-            if not runs:
-                continue
             n = min(len(r["curve"]) for r in runs)
             x = [p["env_steps"] for p in runs[0]["curve"][:n]]
             stats = [mean_std([r["curve"][i][key] for r in runs]) for i in range(n)]

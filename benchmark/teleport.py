@@ -30,7 +30,8 @@ import time
 
 import torch
 
-from online_runs import SETTINGS, combined, machine, mean_std, parse_args, plot_settings, run_settings
+from online_runs import (SETTINGS, combined, machine, mean_std, parse_args, plot_settings, run_settings,
+                         settings_of)
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import somniloquy as S  # noqa: E402
@@ -166,18 +167,17 @@ def write(results, args, provenance, runs_line, peak_mb):
                      f"{f['return']:.2f} | {r['plan_bleu4']:.2f} | {r.get('training_s', '-')} s | "
                      f"{r['wall_s']:.0f} s | "
                      f"{'-' if r.get('peak_mb') is None else str(r['peak_mb']) + ' MB'} |")
-    for setting in SETTINGS:
+    for setting in settings_of(results):
         runs = [r for r in results if r["setting"] == setting]
-        if runs:
-            finals, agains = [r["final"] for r in runs], [r.get("reevaluated") or {} for r in runs]
-            floor, floor_again = mean_of([f["floor"] for f in finals]), mean_of([a.get("floor_mean") for a in agains])
-            lines.append(f"| **{setting}, mean ± std** | {len(runs)} seed{'s' * (len(runs) > 1)} | "
-                         f"{pm([f['tvd'] for f in finals])} "
-                         f"({fmt(floor)}) | {pm([a.get('tvd_mean') for a in agains])} ({fmt(floor_again)}) | "
-                         f"{fmt(mean_of([f['unreadable'] for f in finals]))} | {pm([f['return'] for f in finals], 2)} "
-                         f"| | {pm([r.get('training_s') for r in runs], 0, ' s')} | "
-                         f"{pm([r['wall_s'] for r in runs], 0, ' s')} | "
-                         f"{pm([r.get('peak_mb') for r in runs], 0, ' MB')} |")
+        finals, agains = [r["final"] for r in runs], [r.get("reevaluated") or {} for r in runs]
+        floor, floor_again = mean_of([f["floor"] for f in finals]), mean_of([a.get("floor_mean") for a in agains])
+        lines.append(f"| **{setting}, mean ± std** | {len(runs)} seed{'s' * (len(runs) > 1)} | "
+                     f"{pm([f['tvd'] for f in finals])} "
+                     f"({fmt(floor)}) | {pm([a.get('tvd_mean') for a in agains])} ({fmt(floor_again)}) | "
+                     f"{fmt(mean_of([f['unreadable'] for f in finals]))} | {pm([f['return'] for f in finals], 2)} "
+                     f"| | {pm([r.get('training_s') for r in runs], 0, ' s')} | "
+                     f"{pm([r['wall_s'] for r in runs], 0, ' s')} | "
+                     f"{pm([r.get('peak_mb') for r in runs], 0, ' MB')} |")
     memory = "not measured (reused runs)" if peak_mb is None else f"{peak_mb} MB"
     lines += ["", "- training time: prefill, updates and evaluations, from each run's checkpoint; wall time: the whole "
               "somniloquy.py process (its final report too); peak memory: that process's",
