@@ -1370,9 +1370,9 @@ def landing_frequencies(readings):
     """Per teleporter the plans use, how often their translations say it led to each region.
 
     readings: per sentence, its (teleporter, region) uses, or None where the sentence cannot be read.
-    Every use of a teleporter is one sample; a sentence that cannot be read counts, for every teleporter,
-    as one more outcome of its own (None), whose true probability is 0; so does a landing in a region the
-    teleporter never leads to. Returns {teleporter: {region or None: frequency}}.
+    Every use of a teleporter is one sample; a sentence that cannot be read counts, for every teleporter the
+    readable sentences use, as one more outcome of its own (None), whose true probability is 0; so does a landing
+    in a region the teleporter never leads to. Returns {teleporter: {region or None: frequency}}.
     """
     unreadable = sum(r is None for r in readings)
     uses = [use for r in readings if r for use in r]
