@@ -7,6 +7,7 @@ model sees) and whose ``info["narrator_state"]`` carries the true state the rule
 
 import contextlib
 import copy
+import functools
 import io
 import os
 
@@ -275,11 +276,20 @@ class _OrderedCrafter(crafter.Env):
         super()._balance_chunk(chunk, sorted(objs, key=lambda obj: tuple(obj.pos)))
 
 
+@functools.lru_cache(maxsize=None)
+def generated_crafter_world(world_seed):
+    """A world as generated and its first frame, once per process: the training and evaluation envs of a run share
+    it, and every reset copies it, so it never changes."""
+    env = _OrderedCrafter(seed=world_seed, length=Crafter.max_steps)
+    return env, env.reset()
+
+
 class Crafter(gym.Env):
     """Crafter with one world per run (``world_seed``), dynamics that repeat given the reset seed, ~1 ms resets.
 
     - Every reset restores the world of ``world_seed`` as generated (``reset(seed=...)`` never changes it, as
-      BabyAI's layout seed): world generation (~0.8 s) runs once, later resets copy a snapshot of it.
+      BabyAI's layout seed): world generation, the slow part of crafter's reset, runs once per process and world
+      (``generated_crafter_world``); every reset copies its snapshot.
     - What moves in it does not repeat: each reset reseeds the world's generator (creatures' moves, spawns,
       a sapling's chance, night noise) from the env's own, which ``reset(seed=...)`` seeds, as the paper fixes
       the map and not the creatures. Without it every episode's cows would walk the same way.
@@ -293,7 +303,7 @@ class Crafter(gym.Env):
     max_steps = 1000
 
     def __init__(self, world_seed: int = 0):
-        self.world_seed, self._snapshot, self._env = world_seed, None, None
+        self.world_seed, self._env = world_seed, None
         self.np_random = np.random.default_rng(world_seed)  # until a reset seeds it: a run repeats unseeded too
         self.action_space = gym.spaces.Discrete(len(crafter.constants.actions))
         self.observation_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)})
@@ -309,10 +319,7 @@ class Crafter(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        if self._snapshot is None:
-            env = _OrderedCrafter(seed=self.world_seed, length=self.max_steps)
-            self._snapshot = (env, env.reset())  # the generated world and its first frame
-        env, frame = self._snapshot
+        env, frame = generated_crafter_world(self.world_seed)
         self._env = copy.deepcopy(env, {id(env._textures): env._textures})  # textures are shared, never copied
         self._env._world.random.seed(int(self.np_random.integers(2 ** 31)))
         self._frame = frame.copy()

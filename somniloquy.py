@@ -1750,7 +1750,7 @@ def online_report(cfg: Config, spec: EnvSpec, wm, ckpt, path, trained):
     if not trained:
         final = spec.evaluate(env, wm, actor, cfg, seed=(cfg.seed, 1, final["env_steps"]))
     plans, _ = evaluate_plans(env, wm, actor, spec.narrate, cfg.horizon, plan_lengths_from_continue, seed=(cfg.seed, 2),
-                              episodes=3, frames=4)
+                              episodes=min(3, cfg.eval_episodes), frames=4)  # no more episodes than an evaluation's
     plot_plans(plans, os.path.join(run_dir, "plans.png"), "what the agent said before acting, and what then happened")
     scored = "plan_bleu4" in final  # deterministic: the evaluation scored its plans; stochastic: only informative
     report = {"plan_bleu4": float(np.mean([p["bleu4"] for p in plans])), **final, "example_plans": plan_texts(plans)}

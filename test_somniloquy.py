@@ -21,6 +21,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+if os.environ.get("PYTEST_XDIST_WORKER"):  # two workers on two cores: one thread each, their subprocesses too
+    torch.set_num_threads(1)
+    os.environ["OMP_NUM_THREADS"] = "1"
+
 import envs
 import narrators
 import somniloquy as S
