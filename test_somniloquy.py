@@ -2160,3 +2160,42 @@ def test_a_checkpoint_saved_before_a_setting_existed_counts_as_trained_with_its_
     loaded, _, adopted = S.load_world_model(str(tmp_path / "old.pt"), cfg, S.ENVS["teleport"])
     assert adopted == cfg and type(loaded.rssm) is S.MixturePriorRSSM
     assert all(torch.equal(a, b) for a, b in zip(wm.state_dict().values(), loaded.state_dict().values()))
+
+
+# --- benchmarks --------------------------------------------------------------------------------------------
+
+
+def test_benchmark_combine_tables_finished_results_and_refuses_what_it_cannot(tmp_path, monkeypatch, capsys):
+    """--combine (runs of one world and setting per session) gives one table; a source run with flags for
+    somniloquy.py is its own setting, not another seed of the default; a missing source, or a --tag that would
+    overwrite one, is refused with exit 2 before anything is written."""
+    monkeypatch.syspath_prepend(os.path.join(os.path.dirname(os.path.abspath(__file__)), "benchmark"))
+    import crafter_plans
+    monkeypatch.setattr(crafter_plans, "OUT", str(tmp_path))
+
+    def source(tag, world, plan, flags=()):
+        final = {"plan_bleu4": plan, "constant_bleu4": 0.4, "constant_share": 0.3, "exact_match": 0.4, "return": 2.0,
+                 "achievements": 3.0, "unlocked": ["collect_wood"], "skill": crafter_plans.skill(plan, 0.4),
+                 "ceiling_bleu4": 0.9, "posterior_bleu4": 0.8, "random_return": 1.5, "random_achievements": 2.5,
+                 "shortfall": {"reading": 0.2, "imagination": 0.1, "chance": 0.1}}
+        curve = [{"env_steps": s, **{k: final[k] for k in crafter_plans.CURVE}} for s in (10_000, 20_000)]
+        run = {"setting": "gradients on", "world": world, "machine": f"machine {tag}", "wall_s": 60.0,
+               "train_s": 60.0, "peak_mb": 2000, "final": final, "curve": curve}
+        json.dump({"machine": run["machine"], "jobs": 1, "extra_flags": list(flags), "results": [run]},
+                  open(tmp_path / f"crafter-{tag}.json", "w"))
+
+    source("w0", 0, 0.6), source("w1", 1, 0.7), source("x0", 0, 0.5, ["--cnn-depth", "16"])
+    for argv in (["--combine", "w0", "w9"], ["--combine", "w0", "w1", "--tag", "w1"]):
+        monkeypatch.setattr(sys, "argv", ["crafter_plans.py", *argv])
+        with pytest.raises(SystemExit) as exit_:
+            crafter_plans.main()
+        assert exit_.value.code == 2
+    assert sorted(os.listdir(tmp_path)) == ["crafter-w0.json", "crafter-w1.json", "crafter-x0.json"]
+    monkeypatch.setattr(sys, "argv", ["crafter_plans.py", "--combine", "w0", "w1", "x0"])
+    crafter_plans.main()
+    table = (tmp_path / "crafter.md").read_text()
+    assert "| gradients on | 2 | 0.650 ± 0.050 | 0.42 ± 0.08 |" in table  # the two worlds' mean +- std
+    assert "| gradients on, --cnn-depth 16 | 1 | 0.500 ± 0.000 |" in table
+    assert table.count("machine w0 |") == 1 and "World 1:" in table
+    assert json.load(open(tmp_path / "crafter.json"))["machine"] == "several machines, named in each row"
+    assert (tmp_path / "crafter.png").exists()
