@@ -2165,7 +2165,7 @@ def test_a_checkpoint_saved_before_a_setting_existed_counts_as_trained_with_its_
 # --- benchmarks --------------------------------------------------------------------------------------------
 
 
-def test_benchmark_combine_tables_finished_results_and_refuses_what_it_cannot(tmp_path, monkeypatch, capsys):
+def test_benchmark_combine_tables_finished_results_and_refuses_what_it_cannot(tmp_path, monkeypatch):
     """--combine (runs of one world and setting per session) gives one table; a source run with flags for
     somniloquy.py is its own setting, not another seed of the default; a missing source, or a --tag that would
     overwrite one, is refused with exit 2 before anything is written."""
