@@ -117,7 +117,7 @@ def plot_settings(results, panels, path):
             x = [p["env_steps"] for p in runs[0]["curve"][:n]]
             stats = [mean_std([r["curve"][i][key] for r in runs]) for i in range(n)]
             m, s = np.array([a for a, _ in stats]), np.array([b for _, b in stats])
-            line, = ax.plot(x, m, label=f"{setting} ({len(runs)} runs)")
+            line, = ax.plot(x, m, label=f"{setting} ({len(runs)} run{'s' * (len(runs) > 1)})")
             ax.fill_between(x, m - s, m + s, color=line.get_color(), alpha=0.2)
             if reference:
                 ref = [mean_std([r["curve"][i][reference] for r in runs])[0] for i in range(n)]
