@@ -30,6 +30,7 @@ import envs  # noqa: E402
 import narrators  # noqa: E402
 import somniloquy as S  # noqa: E402
 from crafter_ceiling import final_model, posterior_windows  # noqa: E402
+from crafter_plans import skill  # noqa: E402
 from online_runs import machine  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
@@ -44,8 +45,7 @@ def evaluate(env, wm, actor, cfg, seed):
     constant = float(np.mean([S.sentence_bleu4(best, n) for n in narrations]))
     plan = float(np.mean([p["bleu4"] for p in plans]))
     posterior = posterior_windows(wm, plans, records, S.eval_generators((*seed, 1), "cpu")[1])
-    return {"plan_bleu4": plan, "constant_bleu4": constant, "skill": (plan - constant) / (1 - constant),
-            "posterior_bleu4": posterior}
+    return {"plan_bleu4": plan, "constant_bleu4": constant, "skill": skill(plan, constant), "posterior_bleu4": posterior}
 
 
 @torch.no_grad()
@@ -76,11 +76,11 @@ def collect(env, wm, actor, data, steps, rng, generator):
     return feat, action, states, lengths
 
 
-def screen(run_dir, data, latents, steps, updates, every, windows):
-    """One screen: rows of the re-evaluation before and during translator-only training."""
-    wm, actor, cfg, env_steps = final_model(run_dir)
-    env, seed = envs.make_env("crafter", world_seed=cfg.world_seed), (cfg.seed, 1, env_steps)
-    rows = [{"updates": 0, **evaluate(env, wm, actor, cfg, seed)}]
+def screen(run, data, latents, steps, updates, every, windows):
+    """One screen of a loaded run (its model, env, evaluation seed and trained translator's evaluation): rows of
+    the re-evaluation before and during translator-only training. The run's own translator is left as it was."""
+    wm, actor, cfg, env, seed, baseline = run
+    rows = [{"updates": 0, **baseline}]
     rng, generator = np.random.default_rng(12345), torch.Generator().manual_seed(12345)
     feat, action, states, lengths = collect(env, wm, actor, data, steps, rng, generator)
     trained, translator = wm.translator, copy.deepcopy(wm.translator).requires_grad_(True).train()
@@ -104,10 +104,15 @@ def screen(run_dir, data, latents, steps, updates, every, windows):
             rows.append({"updates": u, **evaluate(env, wm, actor, cfg, seed)})
             wm.translator = trained
             translator.train()
-        print(f"{run_dir} {data}/{latents}: update {u}/{updates}", end="\r", flush=True)
-    print({**rows[-1], "run": run_dir, "data": data, "latents": latents}, flush=True)
-    return {"run": run_dir, "world": cfg.world_seed, "data": data, "latents": latents, "episodes": len(lengths),
-            "rows": rows}
+        print(f"world {cfg.world_seed} {data}/{latents}: update {u}/{updates}", end="\r", flush=True)
+    return {"world": cfg.world_seed, "data": data, "latents": latents, "episodes": len(lengths), "rows": rows}
+
+
+def load(run_dir):
+    """A finished run's frozen model, its world, its final evaluation's seed, and that evaluation redone."""
+    wm, actor, cfg, env_steps = final_model(run_dir)
+    env, seed = envs.make_env("crafter", world_seed=cfg.world_seed), (cfg.seed, 1, env_steps)
+    return wm, actor, cfg, env, seed, evaluate(env, wm, actor, cfg, seed)
 
 
 def main():
@@ -122,8 +127,13 @@ def main():
     parser.add_argument("--windows", type=int, default=128, help="windows per update (the Crafter default)")
     args = parser.parse_args()
     torch.set_num_threads(2)
-    results = [screen(r, *s.split("/"), args.steps, args.updates, args.every, args.windows)
-               for r in args.runs for s in args.screens]
+    results = []
+    for run_dir in args.runs:
+        run = load(run_dir)  # loaded and evaluated once; every screen starts from its trained translator
+        for s in args.screens:
+            results.append({"run": run_dir, **screen(run, *s.split("/"), args.steps, args.updates, args.every,
+                                                     args.windows)})
+            print({**results[-1]["rows"][-1], "run": run_dir, "screen": s}, flush=True)
     json.dump({"machine": machine(), **vars(args), "results": results},
               open(os.path.join(OUT, "crafter_translator.json"), "w"), indent=2)
     lines = [f"# A finished run's translator, retrained alone ({machine()})", "",
